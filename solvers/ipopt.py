@@ -80,6 +80,9 @@ class IpoptSolver:
             "ipopt.acceptable_iter": self.options["acceptable_iter"],
             "ipopt.mu_strategy": self.options["mu_strategy"],
             "ipopt.linear_solver": self.options["linear_solver"],
+            # The plant receives ω_0 as it is: project the result onto the original bounds, which
+            # IPOPT relaxes internally by bound_relax_factor.
+            "ipopt.honor_original_bounds": "yes",
         }
         if warm:
             opts.update({

@@ -1,0 +1,138 @@
+"""The ``mompc`` command: solve, simulate, reproduce.
+
+Bad input ends with one line ``error: <field>: <what is wrong>`` on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from typing import Any, NoReturn, Sequence
+
+import numpy as np
+
+from problems.errors import ScenarioError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:  # one line, no usage dump
+        print(f"error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (np.floating, float)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.bool_):
+        return bool(value)
+    return value
+
+
+def _setup(args: argparse.Namespace):
+    from bench.controller import MOMPCController
+    from problems.mompc import build_problem
+    from problems.scenario import load_scenario
+    from solvers import make_solver
+
+    scenario = load_scenario(args.scenario)
+    solver = make_solver(args.solver, scenario.solver_options)
+    problem = build_problem(scenario)
+    return scenario, problem, MOMPCController(problem, solver)
+
+
+def cmd_solve(args: argparse.Namespace) -> int:
+    scenario, problem, controller = _setup(args)
+    xi = problem.initial_xi()
+    d = controller.decide(xi, 0.0, xi[6])
+    s_r, sdot_r = d.P[:, 0], d.P[:, 1]
+    r = d.result
+    out = {
+        "status": d.status, "success": d.success, "solver": args.solver,
+        "formulation": scenario.formulation, "conventions": scenario.conventions_name,
+        "J1": r.J[0] if r else None, "J2": r.J[1] if r else None, "objective": r.objective if r else None,
+        "alpha": d.alpha, "nu": d.nu, "J1_star": d.J1_star, "delta": d.delta,
+        "U": r.U if r else None, "X": r.Z[:, :7] if r else None,
+        "s_r": s_r, "sdot_r": sdot_r, "iterations": d.iterations, "solve_time_s": d.solve_time_s,
+        "stages": d.stages,
+    }
+    if args.json:
+        print(json.dumps(_jsonable(out)))
+    else:
+        print(f"{args.solver} {scenario.formulation} ({scenario.conventions_name}): {d.status}, "
+              f"{d.iterations} iterations, {1e3 * d.solve_time_s:.2f} ms")
+        if r is not None:
+            print(f"  J1 = {r.J[0]:.6g}, J2 = {r.J[1]:.6g}, objective = {r.objective:.6g}")
+            print(f"  omega_0 = {np.array2string(r.U[0], precision=4)}")
+        if d.alpha is not None:
+            print(f"  alpha = {d.alpha:.6g}")
+        if d.nu is not None:
+            print(f"  nu = {d.nu:.6g}, J1* = {d.J1_star:.6g}, delta = {d.delta:.6g}")
+    return 0 if d.success else 1
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from bench.closed_loop import run_closed_loop, stderr_progress, write_run
+
+    scenario, problem, controller = _setup(args)
+    print(f"simulating {scenario.name}: {scenario.formulation}, {scenario.conventions_name} conventions, "
+          f"{scenario.steps} steps with {args.solver}", file=sys.stderr)
+    log = run_closed_loop(problem, controller.solver, progress=stderr_progress(scenario.name))
+    summary = write_run(log, args.out)
+    print(json.dumps(_jsonable(summary), indent=2))
+    return 0
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from bench.reproduce import reproduce
+    from solvers import make_solver
+
+    make_solver(args.solver)  # an unknown name fails before any work
+    reproduce(args.out, solver_name=args.solver, duration=args.duration)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="mompc", description="Multi-objective MPC path following of an AUV: solver benchmark.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for name, fn, help_ in (("solve", cmd_solve, "one MOMPC solve at the scenario's initial state"),
+                            ("simulate", cmd_simulate, "a closed-loop run (Algorithm 1 or 2)")):
+        p = sub.add_parser(name, help=help_)
+        p.add_argument("scenario", help="scenario file (TOML)")
+        p.add_argument("--solver", default="ipopt")
+        if name == "solve":
+            p.add_argument("--json", action="store_true", help="print one JSON object")
+        else:
+            p.add_argument("--out", required=True, help="output directory")
+        p.set_defaults(fn=fn)
+    p = sub.add_parser("reproduce", help="Section VI of the paper under both convention presets")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--solver", default="ipopt")
+    p.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run (default 20)")
+    p.set_defaults(fn=cmd_reproduce)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

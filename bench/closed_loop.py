@@ -1,0 +1,132 @@
+"""Closed-loop runs of Algorithms 1 and 2: measure, decide, apply ω_0 for dt, repeat."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path as FsPath
+from typing import Callable
+
+import numpy as np
+
+from bench.controller import MOMPCController
+from bench.metrics import summarize
+from problems.mompc import MOMPCProblem
+from problems.plant import Plant
+from solvers import Solver
+
+TRAJECTORY_COLUMNS = (
+    "t", "x", "y", "psi", "u", "v", "r", "s", "Fu", "Fv", "Fr", "vs",
+    "alpha", "nu", "J1", "J2", "J1_star", "delta", "solve_time_s", "iterations", "status", "success",
+)
+
+
+@dataclass
+class ClosedLoopLog:
+    """Per-step records: rows[k] holds the state at t_k and what was applied on [t_k, t_k+1)."""
+
+    problem: MOMPCProblem
+    solver: str
+    rows: list[dict]
+
+    def column(self, name: str) -> np.ndarray:
+        return np.array([np.nan if r.get(name) is None else r[name] for r in self.rows], dtype=float)
+
+
+def run_closed_loop(
+    problem: MOMPCProblem,
+    solver: Solver,
+    plant: Plant | None = None,
+    steps: int | None = None,
+    progress: Callable[[int, int, dict], None] | None = None,
+) -> ClosedLoopLog:
+    """Simulate ``steps`` sampling periods (the scenario's duration by default)."""
+    sc = problem.scenario
+    plant = plant or Plant(sc)
+    steps = sc.steps if steps is None else steps
+    controller = MOMPCController(problem, solver)
+    xi = problem.initial_xi()
+    vs_prev = 0.0
+    s_clock = xi[6]
+    rows: list[dict] = []
+    for k in range(steps):
+        s_r0 = xi[6] if sc.conventions.speed_reference == "restart" else s_clock
+        d = controller.decide(xi, vs_prev, s_r0)
+        row = _state_row(k * sc.dt, xi)
+        J = d.result.J if d.result is not None else (np.nan, np.nan)
+        row.update(
+            Fu=d.omega[0], Fv=d.omega[1], Fr=d.omega[2], vs=d.omega[3], alpha=d.alpha, nu=d.nu,
+            J1=float(J[0]), J2=float(J[1]), J1_star=d.J1_star, delta=d.delta,
+            solve_time_s=d.solve_time_s, iterations=d.iterations, status=d.status, success=d.success,
+        )
+        rows.append(row)
+        if progress is not None:
+            progress(k + 1, steps, row)
+        xi = plant.step(xi, d.omega)
+        vs_prev = float(d.omega[3])
+        s_clock = problem.advance_clock(s_clock)
+        if not np.all(np.isfinite(xi)):
+            break  # the plant diverged: nothing further can be simulated
+    rows.append(_state_row(len(rows) * sc.dt, xi))
+    return ClosedLoopLog(problem, solver.name, rows)
+
+
+def _state_row(t: float, xi: np.ndarray) -> dict:
+    return {"t": round(t, 12), **dict(zip(("x", "y", "psi", "u", "v", "r", "s"), map(float, xi)))}
+
+
+def stderr_progress(label: str, every: int = 20) -> Callable[[int, int, dict], None]:
+    """A progress printer for long runs: one line every ``every`` steps."""
+
+    def report(k: int, steps: int, row: dict) -> None:
+        if k % every == 0 or k == steps:
+            print(f"  {label}: step {k}/{steps}, t = {row['t']:.1f} s, "
+                  f"solve {1e3 * row['solve_time_s']:.1f} ms, {row['status']}", file=sys.stderr, flush=True)
+
+    return report
+
+
+def write_run(log: ClosedLoopLog, out_dir: str | FsPath, label: str | None = None) -> dict:
+    """Write trajectory.csv, summary.json, path.csv and run.json (formats in docs/formats.md)."""
+    out = FsPath(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "trajectory.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=TRAJECTORY_COLUMNS)
+        writer.writeheader()
+        for row in log.rows:
+            writer.writerow({k: _cell(row.get(k)) for k in TRAJECTORY_COLUMNS})
+    summary = summarize(log)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    s = log.column("s")
+    s_grid = np.linspace(min(0.0, np.nanmin(s)) - 0.5, np.nanmax(s) + 1.0, 600)
+    with open(out / "path.csv", "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["s", "x", "y"])
+        for sv in s_grid:
+            writer.writerow([_cell(sv), *map(_cell, log.problem.path_point(sv))])
+    sc = log.problem.scenario
+    meta = {
+        "label": label or sc.name, "scenario": sc.name, "solver": log.solver,
+        "formulation": sc.formulation, "conventions": sc.conventions_name,
+        "switches": {k: getattr(sc.conventions, k) for k in ("integrator", "input_reference", "stage_range", "speed_reference")},
+        "beta": sc.beta if sc.formulation == "ws" and sc.alpha is None else None,
+        "alpha": sc.alpha, "u_ref": sc.u_ref, "force_max": list(sc.force_max),
+        "vs_min": sc.conventions.vs_min, "vs_max": sc.conventions.vs_max,
+        "horizon": sc.horizon, "dt": sc.dt, "weights": sc.weights_name,
+        "path": {"type": sc.path.kind, **sc.path.params},
+    }
+    (out / "run.json").write_text(json.dumps(meta, indent=2) + "\n")
+    return summary
+
+
+def _cell(value) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, (bool, np.bool_)):
+        return str(bool(value))
+    if isinstance(value, (float, np.floating)):
+        return "" if math.isnan(value) else repr(float(value))
+    return str(value)
