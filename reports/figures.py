@@ -32,6 +32,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.ticker import LogFormatter  # noqa: E402
 
 TRAJECTORY_COLUMNS = (
     "t", "x", "y", "u", "Fu", "Fv", "Fr", "vs", "J1", "J2", "J1_star", "solve_time_s", "success",
@@ -39,6 +40,8 @@ TRAJECTORY_COLUMNS = (
 PATH_COLUMNS = ("s", "x", "y")
 RUN_KEYS = ("formulation", "u_ref", "force_max", "vs_min", "vs_max")
 _BOUND_SHOWN_MAX = 50.0  # vs bounds of larger magnitude are stated, not drawn
+_LAST_ENTRIES = ("start", "failed step")
+_OUTSIDE = dict(loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
 _FAIL_STYLE = dict(marker="x", color="red", linestyle="none", markersize=7, zorder=5)
 
 
@@ -112,8 +115,11 @@ def _check_runs(runs: Sequence[Run]) -> None:
         raise ValueError("no runs to plot")
 
 
+_RUN_COLORS = ("C0", "C1", "C2", "C4", "C5", "C6", "C7", "C8", "C9")  # no red: red marks failures
+
+
 def _color(i: int) -> str:
-    return f"C{i % 10}"
+    return _RUN_COLORS[i % len(_RUN_COLORS)]
 
 
 def _save(fig: Figure, out_png: str | Path) -> None:
@@ -144,12 +150,14 @@ def _mark_failed_times(ax: Axes, t: np.ndarray, mask: np.ndarray, label: bool) -
 
 
 def _legend(ax: Axes, **kw: Any) -> None:
+    """Legend if there is more than one entry, with the marker entries ("failed step", ...) last."""
     handles, labels = ax.get_legend_handles_labels()
+    order = sorted(range(len(labels)), key=lambda i: labels[i] in _LAST_ENTRIES)
     if len(handles) > 1:
-        ax.legend(handles, labels, **kw)
+        ax.legend([handles[i] for i in order], [labels[i] for i in order], **kw)
 
 
-def _steps(t: np.ndarray, v: np.ndarray) -> np.ndarray:
+def _steps(v: np.ndarray) -> np.ndarray:
     """Held input values for a steps-post plot: the empty last row repeats the last input."""
     v = v.copy()
     if len(v) > 1 and np.isnan(v[-1]):
@@ -180,7 +188,7 @@ def plot_paths(runs: list[Run], out_png: str | Path, title: str) -> None:
     ax.set_ylabel("y [m]")
     ax.set_title(title)
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
+    _legend(ax, **_OUTSIDE)
     _save(fig, out_png)
 
 
@@ -201,7 +209,7 @@ def plot_surge(runs: list[Run], out_png: str | Path, title: str) -> None:
     ax.set_ylabel("surge velocity u [m/s]")
     ax.set_title(title)
     ax.grid(True, alpha=0.3)
-    _legend(ax, loc="best", fontsize="small")
+    _legend(ax, fontsize="small", **_OUTSIDE)
     _save(fig, out_png)
 
 
@@ -218,10 +226,10 @@ def plot_inputs(run: Run, out_png: str | Path, title: str) -> None:
     ]
     t = run.traj["t"].to_numpy()
     failed = run.failed
-    fig, axes = plt.subplots(4, 1, sharex=True, figsize=(8, 8.5))
+    fig, axes = plt.subplots(4, 1, sharex=True, figsize=(9.5, 8.5))
     for k, (ax, (col, ylabel, bounds)) in enumerate(zip(axes, panels)):
-        v = _steps(t, run.traj[col].to_numpy())
-        ax.plot(t, v, drawstyle="steps-post", color="C0", lw=1.3, label=col)
+        v = _steps(run.traj[col].to_numpy())
+        ax.plot(t, v, drawstyle="steps-post", color="C0", lw=1.3, label="input (held on $[t_k, t_{k+1})$)")
         hidden = []
         shown = False
         for b in bounds:
@@ -238,7 +246,12 @@ def plot_inputs(run: Run, out_png: str | Path, title: str) -> None:
         ax.grid(True, alpha=0.3)
         if hidden:
             ax.set_title(f"bound(s) {', '.join(hidden)} m/s not drawn (off scale)", fontsize="small", loc="right")
-        _legend(ax, loc="upper right", fontsize="small", ncol=3)
+    entries: dict[str, Any] = {}
+    for ax in axes:  # one legend for all panels: the union of their entries
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            entries.setdefault(lab, h)
+    labels = sorted(entries, key=lambda lab: lab in _LAST_ENTRIES)
+    axes[0].legend([entries[lab] for lab in labels], labels, fontsize="small", **_OUTSIDE)
     axes[0].set_title(title)
     axes[-1].set_xlabel("t [s]")
     fig.align_ylabels(axes)
@@ -265,7 +278,7 @@ def plot_value_functions(run: Run, out_png: str | Path, title: str) -> None:
         ("$J_1^*$ (stage 1)" if use_star else "$J_1$", "path-following cost"),
         ("$J_2^*$ (stage 2)" if is_lo else "$J_2$", "speed-assignment cost"),
     )
-    fig, axes = plt.subplots(2, 1, sharex=True, figsize=(8, 6))
+    fig, axes = plt.subplots(2, 1, sharex=True, figsize=(9.5, 6))
     for ax, v, (name, what), color in zip(axes, (j1, traj["J2"].to_numpy(dtype=float)), names, ("C0", "C1")):
         vp = _positive(v)
         if np.isfinite(vp).any():
@@ -278,7 +291,7 @@ def plot_value_functions(run: Run, out_png: str | Path, title: str) -> None:
             _mark_failed_times(ax, t, run.failed, label=True)
         ax.set_ylabel(f"{name} [-]\n({what})")
         ax.grid(True, which="both", alpha=0.3)
-        _legend(ax, loc="best", fontsize="small")
+        _legend(ax, fontsize="small", **_OUTSIDE)
     axes[0].set_title(title)
     axes[-1].set_xlabel("t [s]")
     fig.align_ylabels(axes)
@@ -304,13 +317,16 @@ def plot_solve_times(runs: list[Run], out_png: str | Path, title: str) -> None:
     for p, run in zip(positions, runs):
         ms = run.traj["solve_time_s"].to_numpy(dtype=float) * 1e3
         any_failed |= _mark_failed(ax, np.full(len(ms), float(p)), _positive(ms), run.failed, label=not any_failed)
+    ax.plot([], [], color="k", lw=1.0, label="box: quartiles\nwhiskers: min, max")
     ax.plot([], [], color="C1", label="median")
     ax.plot([], [], "^", color="C2", label="mean")
     if any(np.isfinite(d).any() for d in data):
         ax.set_yscale("log")
+        ax.yaxis.set_major_formatter(LogFormatter(labelOnlyBase=False))
+        ax.yaxis.set_minor_formatter(LogFormatter(labelOnlyBase=False, minor_thresholds=(2, 0.5)))
     ax.set_xticks(positions, ticks, fontsize="small")
     ax.set_ylabel("solve time per step [ms]")
     ax.set_title(title)
     ax.grid(True, axis="y", which="both", alpha=0.3)
-    _legend(ax, loc="best", fontsize="small")
+    _legend(ax, fontsize="small", **_OUTSIDE)
     _save(fig, out_png)

@@ -25,6 +25,7 @@ DEFAULTS: dict[str, Any] = {
     "acceptable_iter": 15,
     "mu_strategy": "monotone",
     "linear_solver": "mumps",
+    "nlp_scaling_method": "gradient-based",
     "print_level": 0,
     "warm_start": True,  # use the previous solution's multipliers and a small initial μ
 }
@@ -80,9 +81,11 @@ class IpoptSolver:
             "ipopt.acceptable_iter": self.options["acceptable_iter"],
             "ipopt.mu_strategy": self.options["mu_strategy"],
             "ipopt.linear_solver": self.options["linear_solver"],
-            # The plant receives ω_0 as it is: project the result onto the original bounds, which
-            # IPOPT relaxes internally by bound_relax_factor.
-            "ipopt.honor_original_bounds": "yes",
+            "ipopt.nlp_scaling_method": self.options["nlp_scaling_method"],
+            # Solve the bounds as stated: IPOPT's default relaxes them by 1e-8 relative, and projecting
+            # that solution back onto the bounds leaves a KKT error of ~1e-5 (the plant then
+            # receives an input off the solved problem's optimum).
+            "ipopt.bound_relax_factor": 0.0,
         }
         if warm:
             opts.update({

@@ -1,0 +1,85 @@
+"""KKT residuals computed from the problem, independent of any solver's own report.
+
+The dynamics are eliminated (single shooting from z_0 = x̂), so the KKT conditions of
+
+    min_U Σ c_i J_i(U)  s.t.  lbu ≤ u_k ≤ ubu,  J_j(U) ≤ δ_j
+
+reduce to the projected gradient of the Lagrangian ∇L = Σ c_i ∇J_i + Σ ν_j ∇J_j (the
+bound multipliers are its signed components at active bounds), plus feasibility and
+complementarity of the objective bounds. Stationarity is measured by the natural
+residual ‖U − Π(U − ∇L)‖∞, Π the projection onto the input box: it needs no
+threshold for "active", and it is zero exactly at a KKT point. Gradients come by AD of
+the rollout.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from problems.ocp import OCP, Scalarization
+
+
+@dataclass
+class KKTReport:
+    stationarity: float  # ‖U − Π(U − ∇L)‖∞ / max(1, ‖∇f‖∞)
+    bound_violation: float  # max violation of the input bounds
+    constraint_violation: float  # max_j max(0, J_j − δ_j) / max(1, |δ_j|)
+    complementarity: float  # max_j |ν_j (J_j − δ_j)| / max(1, |δ_j|)
+    dual_feasibility: float  # max(0, −min ν_j)
+    gradient_norm: float  # ‖∇f‖∞
+
+    @property
+    def worst(self) -> float:
+        return max(self.stationarity, self.bound_violation, self.constraint_violation,
+                   self.complementarity, self.dual_feasibility)
+
+
+def objective_gradients(ocp: OCP, x0: np.ndarray, P: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(J_i(U), ∇_U J_i(U)) for every objective, U flattened stage by stage."""
+    key = "_single_shooting_grad"
+    fun = ocp.__dict__.get(key)
+    if fun is None:
+        Us = ca.SX.sym("U", ocp.nu, ocp.N)
+        z0 = ca.SX.sym("z0", ocp.nx)
+        Ps = ca.SX.sym("P", ocp.np_stage, ocp.N + 1)
+        Z = [z0]
+        for k in range(ocp.N):
+            Z.append(ocp.dynamics(Z[-1], Us[:, k]))
+        J = ca.vertcat(*ocp.objective_expressions(ca.horzcat(*Z), Us, Ps))
+        fun = ca.Function("grad", [z0, Us, Ps], [J, ca.jacobian(J, ca.vec(Us))])
+        object.__setattr__(ocp, key, fun)
+    J, G = fun(x0, U.T, P.T)
+    return np.asarray(J).ravel(), np.asarray(G)
+
+
+def kkt_report(
+    ocp: OCP, x0: np.ndarray, P: np.ndarray, scal: Scalarization, U: np.ndarray,
+    nu: np.ndarray | None = None,
+) -> KKTReport:
+    """KKT residuals of ``scal`` at inputs U with objective-bound multipliers ν."""
+    J, G = objective_gradients(ocp, x0, P, U)
+    c = np.asarray(scal.weights, dtype=float)
+    grad_f = c @ G
+    grad_L = grad_f.copy()
+    nu = np.zeros(len(scal.bounds)) if nu is None else np.asarray(nu, dtype=float)
+    cons, comp = [0.0], [0.0]
+    for (j, delta), nu_j in zip(scal.bounds, nu):
+        grad_L += nu_j * G[j]
+        scale = max(1.0, abs(delta))
+        cons.append(max(0.0, J[j] - delta) / scale)
+        comp.append(abs(nu_j * (J[j] - delta)) / scale)
+    u = U.ravel()
+    lb = np.tile(ocp.lbu, ocp.N)
+    ub = np.tile(ocp.ubu, ocp.N)
+    natural = u - np.clip(u - grad_L, lb, ub)
+    gnorm = float(np.max(np.abs(grad_f)))
+    return KKTReport(
+        stationarity=float(np.max(np.abs(natural))) / max(1.0, gnorm),
+        bound_violation=float(max(0.0, np.max(lb - u), np.max(u - ub))),
+        constraint_violation=max(cons), complementarity=max(comp),
+        dual_feasibility=float(max(0.0, -np.min(nu))) if nu.size else 0.0,
+        gradient_norm=gnorm,
+    )
