@@ -92,6 +92,11 @@ class MOMPCProblem:
     def path_point(self, s: float) -> np.ndarray:
         return np.asarray(self._path(s)[0]).ravel()
 
+    def path_heading(self, s: float) -> float:
+        """Direction of the path tangent p'(s), radians."""
+        dp = np.asarray(self._path(s)[1]).ravel()
+        return float(np.arctan2(dp[1], dp[0]))
+
     def path_error(self, xi: np.ndarray) -> float:
         """‖(x, y) − p(s)‖."""
         return float(np.linalg.norm(np.asarray(xi[:2]) - self.path_point(xi[6])))

@@ -56,16 +56,15 @@ class IpoptSolver:
         N, nx, nu = ocp.N, ocp.nx, ocp.nu
         Z = ca.SX.sym("Z", nx, N + 1)
         U = ca.SX.sym("U", nu, N)
-        x0 = ca.SX.sym("x0", nx)
         P = ca.SX.sym("P", ocp.np_stage, N + 1)
         c = ca.SX.sym("c", len(ocp.objectives))
         J = ocp.objective_expressions(Z, U, P)
         f = sum(c[i] * J[i] for i in range(len(J)))
-        g = [Z[:, 0] - x0]
+        g = []
         for k in range(N):
             g.append(Z[:, k + 1] - ocp.dynamics(Z[:, k], U[:, k]))
         w = ca.vertcat(*[ca.vertcat(Z[:, k], U[:, k]) for k in range(N)], Z[:, N])
-        p = ca.vertcat(x0, ca.vec(P), c)
+        p = ca.vertcat(ca.vec(P), c)
         # With bounds, every J_i is a constraint row J_i ≤ ub_i; rows of unbounded objectives get
         # ub_i = inf, which IPOPT drops, so one nlpsol serves any choice of bounded objective.
         n_obj = len(J)
@@ -105,9 +104,9 @@ class IpoptSolver:
     def _variable_bounds(ocp: OCP) -> tuple[np.ndarray, np.ndarray]:
         lb, ub = [], []
         for k in range(ocp.N + 1):
-            # z_0 is fixed by its equality constraint; state bounds act on z_1 … z_N.
-            lb.append(np.full(ocp.nx, -np.inf) if k == 0 else ocp.lbx)
-            ub.append(np.full(ocp.nx, np.inf) if k == 0 else ocp.ubx)
+            # z_0 = x̂ enters as a fixed variable (set per solve; IPOPT removes it, so z_0 is exact).
+            lb.append(ocp.lbx)
+            ub.append(ocp.ubx)
             if k < ocp.N:
                 lb.append(ocp.lbu)
                 ub.append(ocp.ubu)
@@ -123,17 +122,23 @@ class IpoptSolver:
         ubJ = np.full(n_rows, np.inf)
         for j, delta in scal.bounds:
             ubJ[j] = delta
-        lbg = np.concatenate([np.zeros((N + 1) * nx), np.full(n_rows, -np.inf)])
-        ubg = np.concatenate([np.zeros((N + 1) * nx), ubJ])
-        p = np.concatenate([x0, P.ravel(), np.asarray(scal.weights, float)])
-        args = {"x0": _pack(guess.Z, guess.U), "p": p, "lbx": lbw, "ubx": ubw, "lbg": lbg, "ubg": ubg}
+        lbg = np.concatenate([np.zeros(N * nx), np.full(n_rows, -np.inf)])
+        ubg = np.concatenate([np.zeros(N * nx), ubJ])
+        p = np.concatenate([P.ravel(), np.asarray(scal.weights, float)])
+        lbw, ubw = lbw.copy(), ubw.copy()
+        lbw[:nx] = ubw[:nx] = x0
+        Z0 = np.array(guess.Z, dtype=float)
+        Z0[0] = x0
+        args = {"x0": _pack(Z0, guess.U), "p": p, "lbx": lbw, "ubx": ubw, "lbg": lbg, "ubg": ubg}
         if warm:
-            args["lam_x0"] = _pack(guess.lam_z, guess.lam_u)
+            lam_z = np.array(guess.lam_z, dtype=float)
+            lam_z[0] = guess.lam_dyn[0]
+            args["lam_x0"] = _pack(lam_z, guess.lam_u)
             lam_J = np.zeros(n_rows)
             if guess.nu is not None and n_rows:
                 for (j, _), nu_j in zip(scal.bounds, guess.nu):
                     lam_J[j] = nu_j
-            args["lam_g0"] = np.concatenate([guess.lam_dyn.ravel(), lam_J])
+            args["lam_g0"] = np.concatenate([guess.lam_dyn[1:].ravel(), lam_J])
         start = time.perf_counter()
         try:
             sol = solver(**args)
@@ -145,7 +150,9 @@ class IpoptSolver:
         Z, U = _unpack(w, N, nx, nu)
         lam_z, lam_u = _unpack(np.asarray(sol["lam_x"]).ravel(), N, nx, nu)
         lam_g = np.asarray(sol["lam_g"]).ravel()
-        nu_mult = np.array([lam_g[(N + 1) * nx + j] for j, _ in scal.bounds])
+        nu_mult = np.array([lam_g[N * nx + j] for j, _ in scal.bounds])
+        lam_dyn = np.vstack([lam_z[:1], lam_g[: N * nx].reshape(N, nx)])
+        lam_z[0] = 0.0
         J = ocp.evaluate(Z, U, P)
         return SolveResult(
             solver=self.name,
@@ -153,7 +160,7 @@ class IpoptSolver:
             success=bool(stats["success"]) and bool(np.all(np.isfinite(w))),
             Z=Z, U=U, J=J, objective=float(np.dot(scal.weights, J)),
             iterations=int(stats.get("iter_count", 0)), solve_time_s=elapsed,
-            lam_dyn=lam_g[: (N + 1) * nx].reshape(N + 1, nx), lam_u=lam_u, lam_z=lam_z, nu=nu_mult,
+            lam_dyn=lam_dyn, lam_u=lam_u, lam_z=lam_z, nu=nu_mult,
         )
 
 

@@ -1,0 +1,146 @@
+"""The claims of Section VI as measurements on closed-loop logs (NOTES.md, "Claims").
+
+Every threshold is stated here and printed next to each verdict.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from bench.closed_loop import ClosedLoopLog
+from bench.metrics import path_errors
+
+CONVERGED_M = 0.05  # path error below which the vehicle counts as on the path [m]
+PERPENDICULAR_DEG = 60.0  # "almost perpendicular": approach angle at least this [deg]
+APPROACH_WINDOW_S = 1.0  # the "early on" window for the approach angle [s]
+MOVING_MPS = 0.05  # samples slower than this have no meaningful course [m/s]
+SURGE_TOL_MPS = 0.05  # |mean surge over the last 5 s − u_r| for "settles at u_r" [m/s]
+BOUND_TOL = 1e-9  # relative slack when checking the input bounds
+MONOTONE_RTOL = 1e-6  # J1*_{k+1} > J1*_k (1 + rtol) + 1e-9 counts as an increase
+
+
+def convergence_time(log: ClosedLoopLog, threshold: float = CONVERGED_M) -> float | None:
+    """First time after which the path error stays below ``threshold`` (None: never)."""
+    err = path_errors(log)
+    t = log.column("t")
+    above = np.nonzero(~(err < threshold))[0]
+    if above.size == 0:
+        return float(t[0])
+    if above[-1] == len(err) - 1:
+        return None
+    return float(t[above[-1] + 1])
+
+
+def integrated_path_error(log: ClosedLoopLog) -> float:
+    """∫ ‖(x, y) − p(s)‖ dt over the run [m·s] (trapezoidal rule)."""
+    err, t = path_errors(log), log.column("t")
+    return float(np.sum(0.5 * (err[1:] + err[:-1]) * np.diff(t)))
+
+
+def approach_angle_deg(log: ClosedLoopLog) -> float:
+    """Mean angle between the velocity and the path tangent at p(s) over the first second."""
+    angles = []
+    for r in log.rows:
+        if r["t"] > APPROACH_WINDOW_S:
+            break
+        vx = r["u"] * np.cos(r["psi"]) - r["v"] * np.sin(r["psi"])
+        vy = r["u"] * np.sin(r["psi"]) + r["v"] * np.cos(r["psi"])
+        if np.hypot(vx, vy) < MOVING_MPS:
+            continue
+        d = np.arctan2(vy, vx) - log.problem.path_heading(r["s"])
+        angles.append(abs(np.degrees(np.arctan2(np.sin(d), np.cos(d)))))
+    return float(np.mean(angles)) if angles else float("nan")
+
+
+def mean_surge_last(log: ClosedLoopLog, seconds: float = 5.0) -> float:
+    t = log.column("t")
+    return float(np.mean(log.column("u")[t >= t[-1] - seconds]))
+
+
+def bound_violation(log: ClosedLoopLog) -> float:
+    """Largest violation of the input bounds by an applied input (0 when none)."""
+    ocp = log.problem.ocp
+    U = np.array([[r["Fu"], r["Fv"], r["Fr"], r["vs"]] for r in log.rows[:-1]])
+    return float(max(0.0, np.max(U - ocp.ubu), np.max(ocp.lbu - U)))
+
+
+def increases(values: np.ndarray) -> tuple[int, float]:
+    """(number of increases, largest relative increase) of a sequence meant to decrease."""
+    v = values[np.isfinite(values)]
+    d = v[1:] - v[:-1]
+    bad = d > MONOTONE_RTOL * np.abs(v[:-1]) + 1e-9
+    rel = float(np.max(d[bad] / np.maximum(np.abs(v[:-1][bad]), 1e-12))) if bad.any() else 0.0
+    return int(bad.sum()), rel
+
+
+@dataclass
+class Claim:
+    claim: str
+    conventions: str
+    measured: str
+    criterion: str
+    holds: bool
+
+    def row(self) -> dict:
+        return {"claim": self.claim, "conventions": self.conventions, "measured": self.measured,
+                "criterion": self.criterion, "holds": self.holds}
+
+
+def ws_claims(logs: dict[float, ClosedLoopLog], conventions: str) -> list[Claim]:
+    """The WS claims of Section VI-A from one run per β (β = 1 among them)."""
+    betas = sorted(logs)
+    conv = {b: convergence_time(logs[b]) for b in betas}
+    angles = {b: approach_angle_deg(logs[b]) for b in betas}
+    fmt_t = lambda t: "never" if t is None else f"{t:.1f} s"
+    b1 = logs[1.0]
+    surge = mean_surge_last(b1)
+    u_ref = b1.problem.scenario.u_ref
+    viol = bound_violation(b1)
+    times = [conv[b] for b in betas]
+    iae = [integrated_path_error(logs[b]) for b in betas]
+    faster = all(a > b for a, b in zip(iae, iae[1:]))
+    return [
+        Claim("WS: converges to the path for all three β", conventions,
+              ", ".join(f"β={b:g}: {fmt_t(conv[b])}" for b in betas),
+              f"path error stays < {CONVERGED_M} m", all(t is not None for t in times)),
+        Claim("WS: early on, the vehicle heads almost perpendicular to the path", conventions,
+              ", ".join(f"β={b:g}: {angles[b]:.0f}°" for b in betas),
+              f"mean angle(velocity, tangent) over the first {APPROACH_WINDOW_S:g} s ≥ {PERPENDICULAR_DEG:g}°",
+              all(a >= PERPENDICULAR_DEG for a in angles.values())),
+        Claim("WS: larger β converges faster", conventions,
+              "∫ path error dt = " + ", ".join(f"{v:.4f}" for v in iae) + " m·s; convergence at "
+              + ", ".join(fmt_t(t) for t in times) + f" (β = {', '.join(f'{b:g}' for b in betas)})",
+              "∫ path error dt strictly decreasing in β", faster),
+        Claim("WS (β = 1): surge settles at u_r", conventions, f"mean surge over the last 5 s = {surge:.3f} m/s",
+              f"|ū − u_r| ≤ {SURGE_TOL_MPS} m/s, u_r = {u_ref:g}", abs(surge - u_ref) <= SURGE_TOL_MPS),
+        Claim("WS (β = 1): thrusts and v_s within their bounds", conventions, f"largest violation {viol:.2e}",
+              f"≤ {BOUND_TOL:g} (relative to the bound)", viol <= BOUND_TOL * 500),
+    ]
+
+
+def lo_claims(log: ClosedLoopLog, conventions: str) -> list[Claim]:
+    """The LO claims of Section VI-B."""
+    t_conv = convergence_time(log)
+    angle = approach_angle_deg(log)
+    surge = mean_surge_last(log)
+    u_ref = log.problem.scenario.u_ref
+    n_inc, worst = increases(log.column("J1_star")[:-1])
+    J2 = log.column("J2")[:-1]
+    k_max = int(np.nanargmax(J2))
+    rises_then_falls = 0 < k_max < len(J2) - 1 and J2[k_max] > J2[0] and J2[-1] < J2[k_max]
+    return [
+        Claim("LO: converges to the path", conventions, "never" if t_conv is None else f"{t_conv:.1f} s",
+              f"path error stays < {CONVERGED_M} m", t_conv is not None),
+        Claim("LO: early on, the vehicle heads almost perpendicular to the path", conventions, f"{angle:.0f}°",
+              f"mean angle over the first {APPROACH_WINDOW_S:g} s ≥ {PERPENDICULAR_DEG:g}°", angle >= PERPENDICULAR_DEG),
+        Claim("LO: surge settles at u_r", conventions, f"mean surge over the last 5 s = {surge:.3f} m/s",
+              f"|ū − u_r| ≤ {SURGE_TOL_MPS} m/s, u_r = {u_ref:g}", abs(surge - u_ref) <= SURGE_TOL_MPS),
+        Claim("LO: J1* decreases monotonically", conventions,
+              f"{n_inc} increases in {len(J2) - 1} steps" + (f", largest +{100 * worst:.2g}%" if n_inc else ""),
+              f"no step with J1*_k+1 > J1*_k (1 + {MONOTONE_RTOL:g}) + 1e-9", n_inc == 0),
+        Claim("LO: J2* rises first, then falls", conventions,
+              f"J2*(0) = {J2[0]:.4g}, max {J2[k_max]:.4g} at t = {log.rows[k_max]['t']:.1f} s, J2*(end) = {J2[-1]:.3g}",
+              "maximum after t = 0 and above J2*(0), and the final value below it", bool(rises_then_falls)),
+    ]

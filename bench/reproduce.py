@@ -1,0 +1,114 @@
+"""``mompc reproduce``: Section VI under both convention presets, with the claims measured.
+
+Runs (each written to ``OUT/runs/<label>/`` as soon as it finishes):
+- WS-MOMPC (Section VI-A weights) for β ∈ BETAS under each preset;
+- LO-MOMPC (Section VI-B weights) under each preset, ε relative to J1* at its default;
+- experiments that explain the claims that do not hold with the printed parameters:
+  the paper preset with the feed-forward input reference (the one switch that sets the
+  surge), and LO for larger ε (the trade-off between monotone J1* and the speed assignment).
+Then the claims table (``claims.csv``), the experiments table (``experiments.csv``), the
+figures and ``REPRODUCTION.md`` (see reports/reproduction.py).
+"""
+
+from __future__ import annotations
+
+import csv
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path as FsPath
+
+from bench.claims import convergence_time, increases, lo_claims, mean_surge_last, ws_claims
+from bench.closed_loop import ClosedLoopLog, run_closed_loop, stderr_progress, write_run
+from problems.mompc import build_problem
+from problems.scenario import DEFAULT_EPSILON_REL, Scenario, parse_scenario
+from solvers import make_solver
+
+# β of Fig. 1 is not printed (NOTES.md, item 5): a decade either side of Fig. 2's β = 1.
+BETAS = (0.1, 1.0, 10.0)
+LO_EPSILON_REL = (DEFAULT_EPSILON_REL, 0.1, 1.0)
+LO_EPSILON_ABS = 100.0  # an absolute ε: unlike a relative one it does not vanish with J1*
+PRESETS = ("paper", "authors")
+
+
+def paper_scenario(formulation: str, conventions: str, duration: float) -> Scenario:
+    """Section VI: the sinusoid, x(0) = (0.5, 0, 0, 0, 0, 0), s(0) = 0, N = 10, Δt = 0.1."""
+    return parse_scenario({
+        "path": {"type": "sinusoid"},
+        "mpc": {"formulation": formulation, "conventions": conventions, "horizon": 10, "dt": 0.1},
+        "initial": {"state": [0.5, 0.0, 0.0, 0.0, 0.0, 0.0], "s": 0.0},
+        "sim": {"duration": duration},
+    }, name=f"{conventions}-{formulation}")
+
+
+def reproduce(out: str | FsPath, solver_name: str = "ipopt", duration: float = 20.0) -> FsPath:
+    out = FsPath(out)
+    runs_dir = out / "runs"
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    claims, experiments = [], []
+
+    def run(label: str, scenario: Scenario) -> ClosedLoopLog:
+        print(f"[{time.perf_counter() - started:5.1f} s] {label}", file=sys.stderr, flush=True)
+        solver = make_solver(solver_name, scenario.solver_options)
+        log = run_closed_loop(build_problem(scenario), solver, progress=stderr_progress(label, every=100))
+        write_run(log, runs_dir / label, label=label)
+        return log
+
+    def experiment(label: str, log: ClosedLoopLog, purpose: str) -> None:
+        n_inc, _ = increases(log.column("J1_star")[:-1])
+        t_conv = convergence_time(log)
+        sc = log.problem.scenario
+        experiments.append({
+            "run": label, "purpose": purpose, "formulation": sc.formulation, "conventions": sc.conventions_name,
+            "input_reference": sc.conventions.input_reference,
+            "epsilon": _epsilon_label(sc),
+            "convergence_time_s": "" if t_conv is None else t_conv,
+            "mean_surge_last_5s": round(mean_surge_last(log), 4),
+            "J1_star_increases": n_inc if sc.formulation == "lo" else "",
+            "failed_steps": sum(not r["success"] for r in log.rows[:-1]),
+        })
+
+    for conv in PRESETS:
+        ws = paper_scenario("ws", conv, duration)
+        logs = {b: run(f"ws-{conv}-beta{b:g}", ws.with_(beta=b)) for b in BETAS}
+        claims += [c.row() for c in ws_claims(logs, conv)]
+        lo = paper_scenario("lo", conv, duration)
+        lo_log = run(f"lo-{conv}", lo)
+        claims += [c.row() for c in lo_claims(lo_log, conv)]
+        experiment(f"ws-{conv}-beta1", logs[1.0], "WS as printed")
+        experiment(f"lo-{conv}", lo_log, "LO as printed (default ε)")
+        for eps in LO_EPSILON_REL[1:]:
+            label = f"lo-{conv}-epsrel{eps:g}"
+            experiment(label, run(label, lo.with_(epsilon_rel=eps)), "LO with a larger relative ε")
+        label = f"lo-{conv}-eps{LO_EPSILON_ABS:g}"
+        experiment(label, run(label, lo.with_(epsilon=LO_EPSILON_ABS)), "LO with an absolute ε")
+        _write_csv(out / "claims.csv", claims)
+        _write_csv(out / "experiments.csv", experiments)
+
+    ws = paper_scenario("ws", "paper", duration)
+    label = "ws-paper-beta1-feedforward"
+    sc = ws.with_(conventions=replace(ws.conventions, input_reference="feedforward"))
+    experiment(label, run(label, sc), "paper preset, input penalty on ω − ω_ref")
+    _write_csv(out / "experiments.csv", experiments)
+
+    from reports.reproduction import write_reproduction_report
+
+    report = write_reproduction_report(out)
+    print(f"[{time.perf_counter() - started:5.1f} s] wrote {report}", file=sys.stderr, flush=True)
+    return report
+
+
+def _epsilon_label(sc: Scenario) -> str:
+    if sc.formulation != "lo":
+        return ""
+    if sc.epsilon is not None:
+        return f"{sc.epsilon:g}"
+    return f"{DEFAULT_EPSILON_REL if sc.epsilon_rel is None else sc.epsilon_rel:g} J1*"
+
+
+def _write_csv(path: FsPath, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
