@@ -1,0 +1,83 @@
+"""Closed loops on every path type and both presets, the speed-reference modes, the claims' metrics, reproduce."""
+
+import json
+
+import numpy as np
+import pytest
+
+from bench.claims import convergence_time, increases, integrated_path_error
+from bench.cli import main
+from bench.closed_loop import ClosedLoopLog, run_closed_loop
+from bench.controller import MOMPCController
+from problems.mompc import build_problem
+from problems.scenario import parse_scenario
+from solvers.ipopt import IpoptSolver
+
+PATHS = {
+    "sinusoid": ({"type": "sinusoid"}, [0.5, 0, 0, 0, 0, 0]),
+    "line": ({"type": "line", "heading": 0.5}, [0, -0.5, 0, 0, 0, 0]),
+    "circle": ({"type": "circle", "radius": 3.0}, [0, -2.5, 0, 0, 0, 0]),
+    "figure8": ({"type": "figure8", "size": 4.0}, [0.3, -0.3, 0, 0, 0, 0]),
+    "waypoints": ({"type": "waypoints", "points": [[0, 0], [3, 1], [6, -1], [9, 1]]}, [0, -0.5, 0, 0, 0, 0]),
+}
+
+
+def _scenario(path, state, **mpc):
+    return parse_scenario({"path": path, "initial": {"state": state}, "mpc": mpc, "sim": {"duration": 3.0}})
+
+
+@pytest.mark.parametrize("conventions", ["paper", "authors"])
+@pytest.mark.parametrize("formulation", ["ws", "lo"])
+@pytest.mark.parametrize("kind", sorted(PATHS))
+def test_every_path_and_preset_runs_and_approaches_the_path(kind, formulation, conventions):
+    path, state = PATHS[kind]
+    pb = build_problem(_scenario(path, state, formulation=formulation, conventions=conventions))
+    log = run_closed_loop(pb, IpoptSolver())
+    assert all(r["success"] for r in log.rows[:-1]), [r["status"] for r in log.rows if not r.get("success", True)]
+    err = [pb.path_error(np.array([r[k] for k in ("x", "y", "psi", "u", "v", "r", "s")])) for r in log.rows]
+    assert err[-1] < 0.05 and err[-1] < err[0]
+
+
+def test_clock_speed_reference_runs_on_its_own():
+    path, state = PATHS["sinusoid"]
+    pb = build_problem(_scenario(path, state, speed_reference="clock"))
+    controller = MOMPCController(pb, IpoptSolver())
+    log = run_closed_loop(pb, controller.solver, steps=5)
+    s_clock = 0.0
+    for _ in range(5):
+        s_clock = pb.advance_clock(s_clock)
+    # After 5 steps the clock has advanced by about 5 dt ṡ_r, whatever the vehicle did.
+    assert s_clock == pytest.approx(5 * 0.1 / np.sqrt(2), rel=0.01)
+    assert log.rows[-1]["s"] != pytest.approx(s_clock, abs=1e-6)
+
+
+def _fake_log(errors):
+    pb = build_problem(_scenario({"type": "line"}, [0, 0, 0, 0, 0, 0]))
+    rows = [{"t": 0.1 * k, "x": 0.1 * k, "y": e, "psi": 0, "u": 1, "v": 0, "r": 0, "s": 0.1 * k}
+            for k, e in enumerate(errors)]
+    return ClosedLoopLog(pb, "fake", rows)
+
+
+def test_convergence_metrics_on_known_errors():
+    log = _fake_log([0.5, 0.2, 0.04, 0.06, 0.01, 0.0])
+    assert convergence_time(log) == pytest.approx(0.4)
+    assert convergence_time(_fake_log([0.5, 0.1, 0.06])) is None
+    assert integrated_path_error(log) == pytest.approx(0.1 * (0.35 + 0.12 + 0.05 + 0.035 + 0.005))
+    assert increases(np.array([5.0, 4.0, 4.5, 1.0, 1.0])) == (1, pytest.approx(0.125))
+    assert increases(np.array([3.0, 2.0, 1.0])) == (0, 0.0)
+
+
+def test_reproduce_writes_claims_figures_and_report(tmp_path):
+    out = tmp_path / "repro"
+    assert main(["reproduce", "--out", str(out), "--duration", "2"]) == 0
+    claims = (out / "claims.csv").read_text().splitlines()
+    assert len(claims) == 1 + 2 * 10
+    assert claims[0] == "claim,conventions,measured,criterion,holds"
+    report = (out / "REPRODUCTION.md").read_text()
+    assert report.count("![") == 15
+    for line in report.splitlines():
+        if line.startswith("!["):
+            assert (out / line.split("](")[1].rstrip(")")).stat().st_size > 5000
+    for run in ("ws-paper-beta0.1", "ws-authors-beta10", "lo-paper", "lo-authors-eps100"):
+        summary = json.loads((out / "runs" / run / "summary.json").read_text())
+        assert summary["steps"] == 20

@@ -1,0 +1,82 @@
+"""Scenario parsing: defaults, presets, overrides and the checks that name the field."""
+
+import pytest
+
+from problems.errors import ScenarioError
+from problems.presets import WEIGHT_PRESETS
+from problems.scenario import DEFAULT_EPSILON_REL, parse_scenario
+
+BASE = {"path": {"type": "sinusoid"}, "initial": {"state": [0.5, 0, 0, 0, 0, 0]}}
+
+
+def _with(**sections):
+    data = {k: dict(v) for k, v in BASE.items()}
+    for key, value in sections.items():
+        data.setdefault(key, {}).update(value)
+    return parse_scenario(data)
+
+
+def test_defaults_follow_the_paper():
+    sc = _with()
+    assert (sc.horizon, sc.dt, sc.formulation, sc.conventions_name) == (10, 0.1, "ws", "paper")
+    assert sc.weights == WEIGHT_PRESETS["paper-ws"] and sc.steps == 200
+    assert (sc.conventions.vs_min, sc.conventions.vs_max, sc.force_max) == (0.0, 2.0, (500.0, 500.0, 500.0))
+    assert sc.conventions.integrator == "rk4" and sc.conventions.input_reference == "none"
+    assert _with(mpc={"formulation": "lo"}).weights == WEIGHT_PRESETS["paper-lo"]
+
+
+def test_authors_preset_and_single_switches():
+    sc = _with(mpc={"conventions": "authors"})
+    c = sc.conventions
+    assert (c.integrator, c.input_reference, c.stage_range, c.vs_min, c.vs_max) == ("euler", "feedforward", "1..N", -100, 100)
+    sc = _with(mpc={"conventions": "authors", "integrator": "rk4"}, bounds={"vs_min": 0.0})
+    assert sc.conventions.integrator == "rk4" and sc.conventions.input_reference == "feedforward"
+    assert sc.conventions.vs_min == 0.0 and sc.conventions.vs_max == 100.0
+
+
+def test_explicit_weights_replace_the_preset():
+    sc = _with(mpc={"Q1": [1, 2, 3, 4, 5, 6, 7], "R2": [1, 1, 1, 1]})
+    assert sc.weights.Q1 == (1, 2, 3, 4, 5, 6, 7) and sc.weights.R2 == (1, 1, 1, 1)
+    assert sc.weights.Q2 == WEIGHT_PRESETS["paper-ws"].Q2 and sc.weights_name == "paper-ws+custom"
+
+
+def test_lo_delta():
+    assert _with().lo_delta(200.0) == pytest.approx(200.0 * (1 + DEFAULT_EPSILON_REL))
+    assert _with(mpc={"epsilon": 5.0}).lo_delta(200.0) == 205.0
+    assert _with(mpc={"epsilon_rel": 0.5}).lo_delta(200.0) == 300.0
+
+
+@pytest.mark.parametrize("sections,field", [
+    ({"mpc": {"epsilon": 1.0, "epsilon_rel": 0.1}}, "mpc.epsilon"),
+    ({"mpc": {"epsilon": -1.0}}, "mpc.epsilon"),
+    ({"mpc": {"alpha": 1.5}}, "mpc.alpha"),
+    ({"mpc": {"beta": 0}}, "mpc.beta"),
+    ({"mpc": {"K": [1, 1]}}, "mpc.K"),
+    ({"mpc": {"R1": [1, 1, 1, -1]}}, "mpc.R1"),
+    ({"mpc": {"integrator": "rk45"}}, "mpc.integrator"),
+    ({"mpc": {"conventions": "book"}}, "mpc.conventions"),
+    ({"mpc": {"weights": "mine"}}, "mpc.weights"),
+    ({"mpc": {"horizon": True}}, "mpc.horizon"),
+    ({"mpc": {"u_ref": 0}}, "mpc.u_ref"),
+    ({"sim": {"duration": 0}}, "sim.duration"),
+    ({"sim": {"steps": 3}}, "sim.steps"),
+    ({"initial": {"state": [0, 0, 0, 0, 0, "a"]}}, "initial.state"),
+    ({"initial": {"s": float("inf")}}, "initial.s"),
+    ({"bounds": {"force_max": [500, 0, 500]}}, "bounds.force_max"),
+    ({"bounds": {"vs_min": 1.0, "vs_max": 0.5}}, "bounds.vs_min"),
+    ({"vehicle": {"D_u": -1}}, "vehicle.D_u"),
+    ({"path": {"type": "circle", "radius": -1}}, "path.radius"),
+])
+def test_bad_values_name_their_field(sections, field):
+    with pytest.raises(ScenarioError) as err:
+        _with(**sections)
+    assert err.value.field == field
+
+
+def test_missing_path_and_state():
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario({"initial": {"state": [0] * 6}})
+    assert err.value.field == "path.type"
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario({"path": {"type": "line"}})
+    assert err.value.field == "initial.state"
