@@ -61,7 +61,7 @@ def cmd_solve(args: argparse.Namespace) -> int:
         "formulation": scenario.formulation, "conventions": scenario.conventions_name,
         "J1": r.J[0] if r else None, "J2": r.J[1] if r else None, "objective": r.objective if r else None,
         "alpha": d.alpha, "nu": d.nu, "J1_star": d.J1_star, "delta": d.delta,
-        "U": r.U if r else None, "X": r.Z[:, :7] if r else None,
+        "U": r.U if r else None, "X": r.Z[:, : len(xi)] if r else None,
         "s_r": s_r, "sdot_r": sdot_r, "iterations": d.iterations, "solve_time_s": d.solve_time_s,
         "stages": d.stages,
     }

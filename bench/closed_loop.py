@@ -20,7 +20,7 @@ from solvers import Solver
 
 TRAJECTORY_COLUMNS = (
     "t", "x", "y", "psi", "u", "v", "r", "s", "Fu", "Fv", "Fr", "vs",
-    "alpha", "nu", "J1", "J2", "J1_star", "delta", "solve_time_s", "iterations", "status", "success",
+    "alpha", "nu", "J1", "J2", "J1_star", "delta", "solve_time_s", "iterations", "status", "success", "sdot",
 )
 
 
@@ -75,7 +75,8 @@ def run_closed_loop(
 
 
 def _state_row(t: float, xi: np.ndarray) -> dict:
-    return {"t": round(t, 12), **dict(zip(("x", "y", "psi", "u", "v", "r", "s"), map(float, xi)))}
+    """The measured state; ṡ (a state only under the path dynamics (39)) in ``sdot``."""
+    return {"t": round(t, 12), **dict(zip(("x", "y", "psi", "u", "v", "r", "s", "sdot"), map(float, xi)))}
 
 
 def stderr_progress(label: str, every: int = 20) -> Callable[[int, int, dict], None]:
@@ -111,7 +112,8 @@ def write_run(log: ClosedLoopLog, out_dir: str | FsPath, label: str | None = Non
     meta = {
         "label": label or sc.name, "scenario": sc.name, "solver": log.solver,
         "formulation": sc.formulation, "conventions": sc.conventions_name,
-        "switches": {k: getattr(sc.conventions, k) for k in ("integrator", "input_reference", "stage_range", "speed_reference")},
+        "switches": {k: getattr(sc.conventions, k)
+                     for k in ("integrator", "input_reference", "stage_range", "speed_reference", "path_dynamics")},
         "beta": sc.beta if sc.formulation == "ws" and sc.alpha is None else None,
         "alpha": sc.alpha, "u_ref": sc.u_ref, "force_max": list(sc.force_max),
         "vs_min": sc.conventions.vs_min, "vs_max": sc.conventions.vs_max,

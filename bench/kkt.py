@@ -8,8 +8,11 @@ reduce to the projected gradient of the Lagrangian ∇L = Σ c_i ∇J_i + Σ ν_
 bound multipliers are its signed components at active bounds), plus feasibility and
 complementarity of the objective bounds. Stationarity is measured by the natural
 residual ‖U − Π(U − ∇L)‖∞, Π the projection onto the input box: it needs no
-threshold for "active", and it is zero exactly at a KKT point. Gradients come by AD of
-the rollout.
+threshold for "active", and it is zero exactly at a KKT point. State bounds
+lbx ≤ z_k ≤ ubx (k ≥ 1) are general constraints of U: their multipliers μ ≥ 0 are
+estimated by non-negative least squares on the components of ∇L that no input
+bound holds, over the state bounds active within ``active_tol``. Gradients come by
+AD of the rollout.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+from scipy.optimize import nnls
 
 from problems.ocp import OCP, Scalarization
 
@@ -30,15 +34,16 @@ class KKTReport:
     complementarity: float  # max_j |ν_j (J_j − δ_j)| / max(1, |δ_j|)
     dual_feasibility: float  # max(0, −min ν_j)
     gradient_norm: float  # ‖∇f‖∞
+    state_violation: float = 0.0  # max violation of the state bounds
 
     @property
     def worst(self) -> float:
         return max(self.stationarity, self.bound_violation, self.constraint_violation,
-                   self.complementarity, self.dual_feasibility)
+                   self.complementarity, self.dual_feasibility, self.state_violation)
 
 
-def objective_gradients(ocp: OCP, x0: np.ndarray, P: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(J_i(U), ∇_U J_i(U)) for every objective, U flattened stage by stage."""
+def objective_gradients(ocp: OCP, x0: np.ndarray, P: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(J_i(U), ∇_U J_i(U), z_1 … z_N, ∂(z_1 … z_N)/∂U), U flattened stage by stage."""
     key = "_single_shooting_grad"
     fun = ocp.__dict__.get(key)
     if fun is None:
@@ -49,18 +54,26 @@ def objective_gradients(ocp: OCP, x0: np.ndarray, P: np.ndarray, U: np.ndarray) 
         for k in range(ocp.N):
             Z.append(ocp.dynamics(Z[-1], Us[:, k]))
         J = ca.vertcat(*ocp.objective_expressions(ca.horzcat(*Z), Us, Ps))
-        fun = ca.Function("grad", [z0, Us, Ps], [J, ca.jacobian(J, ca.vec(Us))])
+        states = ca.vertcat(*Z[1:])
+        fun = ca.Function("grad", [z0, Us, Ps], [J, ca.jacobian(J, ca.vec(Us)), states, ca.jacobian(states, ca.vec(Us))])
         object.__setattr__(ocp, key, fun)
-    J, G = fun(x0, U.T, P.T)
-    return np.asarray(J).ravel(), np.asarray(G)
+    return tuple(np.asarray(v) for v in fun(x0, U.T, P.T))
+
+
+def _near(values: np.ndarray, bounds: np.ndarray, tol: float) -> np.ndarray:
+    """Which values lie within tol·max(1, |bound|) of a finite bound."""
+    finite = np.isfinite(bounds)
+    b = np.where(finite, bounds, 0.0)
+    return finite & (np.abs(values - b) <= tol * np.maximum(1.0, np.abs(b)))
 
 
 def kkt_report(
     ocp: OCP, x0: np.ndarray, P: np.ndarray, scal: Scalarization, U: np.ndarray,
-    nu: np.ndarray | None = None,
+    nu: np.ndarray | None = None, active_tol: float = 1e-6,
 ) -> KKTReport:
     """KKT residuals of ``scal`` at inputs U with objective-bound multipliers ν."""
-    J, G = objective_gradients(ocp, x0, P, U)
+    J, G, Zs, dZ = objective_gradients(ocp, x0, P, U)
+    J = J.ravel()
     c = np.asarray(scal.weights, dtype=float)
     grad_f = c @ G
     grad_L = grad_f.copy()
@@ -74,6 +87,17 @@ def kkt_report(
     u = U.ravel()
     lb = np.tile(ocp.lbu, ocp.N)
     ub = np.tile(ocp.ubu, ocp.N)
+    zs = Zs.ravel()
+    lbx, ubx = np.tile(ocp.lbx, ocp.N), np.tile(ocp.ubx, ocp.N)
+    state_violation = float(max(0.0, np.max(lbx - zs), np.max(zs - ubx)))
+    # Active state bounds, as constraints c(U) ≤ 0 with gradients ∓∂z/∂U.
+    rows = [-dZ[i] for i in np.nonzero(_near(zs, lbx, active_tol))[0]]
+    rows += [dZ[i] for i in np.nonzero(_near(zs, ubx, active_tol))[0]]
+    if rows:
+        A = np.array(rows)
+        held = _near(u, lb, active_tol) | _near(u, ub, active_tol)
+        mu, _ = nnls(A[:, ~held].T, -grad_L[~held])
+        grad_L = grad_L + A.T @ mu
     natural = u - np.clip(u - grad_L, lb, ub)
     gnorm = float(np.max(np.abs(grad_f)))
     return KKTReport(
@@ -81,5 +105,5 @@ def kkt_report(
         bound_violation=float(max(0.0, np.max(lb - u), np.max(u - ub))),
         constraint_violation=max(cons), complementarity=max(comp),
         dual_feasibility=float(max(0.0, -np.min(nu))) if nu.size else 0.0,
-        gradient_norm=gnorm,
+        gradient_norm=gnorm, state_violation=state_violation,
     )

@@ -25,7 +25,9 @@ def summarize(log: "ClosedLoopLog") -> dict:
     err = path_errors(log)
     applied = log.rows[:-1]
     forces = np.array([[r["Fu"], r["Fv"], r["Fr"]] for r in applied], dtype=float).reshape(-1, 3)
-    vs = log.column("vs")[:-1]
+    # The path speed: the input v_s under (10), the state ṡ under (39).
+    second = log.problem.scenario.conventions.path_dynamics == "second-order"
+    vs = log.column("sdot") if second else log.column("vs")[:-1]
     times = log.column("solve_time_s")[:-1]
     T = t[-1]
     second_half = t >= T / 2

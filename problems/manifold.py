@@ -42,16 +42,15 @@ def speed_rate(path: Path, s: ca.SX, u_ref: float) -> ca.SX:
     return u_ref / ca.sqrt(dp[0] ** 2 + dp[1] ** 2)
 
 
-def feedforward_forces(vehicle: Vehicle, path: Path, s: ca.SX, sdot: ca.SX) -> ca.SX:
-    """Thrust that holds the vehicle on the manifold at constant path speed ṡ.
+def feedforward_forces(vehicle: Vehicle, path: Path, s: ca.SX, sdot: ca.SX, sddot: ca.SX = 0) -> ca.SX:
+    """Thrust that holds the vehicle on the manifold moving with ṡ, s̈.
 
-    The inverse dynamics (37) along ν_p = (p_u, p_v, p_r) with ν̇_p = ∂ν_p/∂s · ṡ
-    (s̈ = 0 under the path dynamics (10)): the damping, Coriolis and acceleration
-    terms all kept.
+    The inverse dynamics (37) along ν_p = (p_u, p_v, p_r) with
+    ν̇_p = ∂ν_p/∂s · ṡ + ∂ν_p/∂ṡ · s̈ (s̈ = 0 under the path dynamics (10)): the
+    damping, Coriolis and acceleration terms all kept.
     """
-    s_sym = ca.SX.sym("s")
-    sdot_sym = ca.SX.sym("sdot")
+    s_sym, sdot_sym, sddot_sym = ca.SX.sym("s"), ca.SX.sym("sdot"), ca.SX.sym("sddot")
     nu_p = zpe_state(path, s_sym, sdot_sym)[3:6]
-    nu_dot = ca.jacobian(nu_p, s_sym) * sdot_sym
-    tau = ca.Function("tau_ff", [s_sym, sdot_sym], [inverse_dynamics(vehicle, nu_p, nu_dot)])
-    return tau(s, sdot)
+    nu_dot = ca.jacobian(nu_p, s_sym) * sdot_sym + ca.jacobian(nu_p, sdot_sym) * sddot_sym
+    tau = ca.Function("tau_ff", [s_sym, sdot_sym, sddot_sym], [inverse_dynamics(vehicle, nu_p, nu_dot)])
+    return tau(s, sdot, sddot)

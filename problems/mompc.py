@@ -1,10 +1,15 @@
 """The MOMPC path-following problem (11)-(13) compiled into the stage-wise :class:`OCP`.
 
-OCP state z = (x, y, ψ, u, v, r, s, v_s⁻): the augmented state ξ of (11) plus the
-path speed v_s applied in the previous stage. The extra entry is an exact
-reformulation: it lets the terminal reference ξ_p,N = col(p_x(s_N, v_s,N−1), s_N),
-and the stage references of the ``1..N`` convention, depend on the previous
-input while every function stays stage-local (block-banded Hessian).
+Path dynamics (10), ṡ = v_s (the default): OCP state z = (x, y, ψ, u, v, r, s, v_s⁻),
+the augmented state ξ of (11) plus the path speed v_s applied in the previous stage.
+The extra entry is an exact reformulation: it lets the terminal reference
+ξ_p,N = col(p_x(s_N, v_s,N−1), s_N), and the stage references of the ``1..N``
+convention, depend on the previous input while every function stays stage-local
+(block-banded Hessian).
+
+Path dynamics (39), s̈ = v_s (``path_dynamics = "second-order"``): ṡ is a state,
+z = ξ = (x, y, ψ, u, v, r, s, ṡ), the path input is s̈, the references use the
+state ṡ, and forward motion vs_min ≤ ṡ ≤ vs_max is a state bound.
 
 Stage parameters p_k = (s_r,k, ṡ_r,k), k = 0 … N: the speed-assignment reference of J2.
 """
@@ -22,25 +27,38 @@ from problems.ocp import OCP, Guess, Objective
 from problems.paths import path_function
 from problems.presets import INPUT_NAMES, STATE_NAMES
 from problems.scenario import Scenario
-from problems.vehicle import vehicle_ode
+from problems.vehicle import Vehicle, vehicle_ode
 
-NXI = 7  # ξ = col(x, s)
-NX = 8  # z = col(ξ, v_s⁻)
-NU = 4  # ω = col(τ, v_s)
+NU = 4  # ω = col(τ, path input)
+NREF = 7  # the residual compares col(x, s) with its reference, (13)
 PSI = 2  # index of ψ in ξ
 
 
-def augmented_ode(scenario: Scenario):
-    """ξ̇ = col(f(x, τ), v_s): the vehicle (1)-(2) with the path dynamics (10)."""
+def second_order(scenario: Scenario) -> bool:
+    return scenario.conventions.path_dynamics == "second-order"
+
+
+def state_size(scenario: Scenario) -> int:
+    """Length of ξ: 7 under (10), 8 under (39) (ṡ appended)."""
+    return 8 if second_order(scenario) else 7
+
+
+def augmented_ode(scenario: Scenario, vehicle: Vehicle | None = None, drift: ca.DM | None = None):
+    """ξ̇ = col(f(x, τ), v_s) with (10), or col(f(x, τ), ṡ, s̈) with (39)."""
+    vehicle = vehicle or scenario.vehicle
+    drift = ca.DM.zeros(6) if drift is None else drift
 
     def ode(xi: ca.SX, omega: ca.SX) -> ca.SX:
-        return ca.vertcat(vehicle_ode(scenario.vehicle, xi[:6], omega[:3]), omega[3])
+        x_dot = vehicle_ode(vehicle, xi[:6], omega[:3]) + drift
+        if second_order(scenario):
+            return ca.vertcat(x_dot, xi[7], omega[3])
+        return ca.vertcat(x_dot, omega[3])
 
     return ode
 
 
 def _state_error(xi: ca.SX, ref: ca.SX) -> ca.SX:
-    e = xi - ref
+    e = xi[:NREF] - ref
     return ca.vertcat(e[:PSI], wrap_angle(e[PSI]), e[PSI + 1 :])
 
 
@@ -76,17 +94,19 @@ class MOMPCProblem:
 
     # -- states ---------------------------------------------------------------------
     def initial_xi(self) -> np.ndarray:
-        return np.array([*self.scenario.initial_state, self.scenario.initial_s], dtype=float)
+        sdot = [self.scenario.initial_sdot] if second_order(self.scenario) else []
+        return np.array([*self.scenario.initial_state, self.scenario.initial_s, *sdot], dtype=float)
 
-    @staticmethod
-    def augment(xi: np.ndarray, vs_prev: float) -> np.ndarray:
-        return np.concatenate([np.asarray(xi, dtype=float), [vs_prev]])
+    def augment(self, xi: np.ndarray, vs_prev: float) -> np.ndarray:
+        """The OCP's initial state z_0 from the measured ξ and the path input last applied."""
+        xi = np.asarray(xi, dtype=float)
+        return xi.copy() if second_order(self.scenario) else np.concatenate([xi, [vs_prev]])
 
     def logistic_alpha(self, xi: np.ndarray) -> float:
         """α(Er) = 1/(1 + exp(−β Er)) of (15), Er = ‖η − η_p(s)‖²_K with the heading error wrapped."""
         if self.scenario.alpha is not None:
             return self.scenario.alpha
-        er = float(self._er(xi))
+        er = float(self._er(np.asarray(xi)[:NREF]))
         return float(1.0 / (1.0 + np.exp(-self.scenario.beta * er)))
 
     def path_point(self, s: float) -> np.ndarray:
@@ -102,9 +122,10 @@ class MOMPCProblem:
         return float(np.linalg.norm(np.asarray(xi[:2]) - self.path_point(xi[6])))
 
     def cold_start(self, z0: np.ndarray, P: np.ndarray) -> Guess:
-        """Zero forces and v_s = ṡ_r (clipped to its bounds), states rolled out from z0."""
+        """Zero forces and v_s = ṡ_r (clipped to its bounds; s̈ = 0 under (39)), states rolled out from z0."""
         U = np.zeros((self.ocp.N, NU))
-        U[:, 3] = np.clip(P[: self.ocp.N, 1], self.ocp.lbu[3], self.ocp.ubu[3])
+        if not second_order(self.scenario):
+            U[:, 3] = np.clip(P[: self.ocp.N, 1], self.ocp.lbu[3], self.ocp.ubu[3])
         return Guess(self.ocp.rollout(z0, U), U)
 
 
@@ -113,34 +134,48 @@ def build_problem(scenario: Scenario) -> MOMPCProblem:
     conv = scenario.conventions
     N, dt, path, W = scenario.horizon, scenario.dt, scenario.path, scenario.weights
     ode = augmented_ode(scenario)
-    z = ca.SX.sym("z", NX)
+    n_xi = state_size(scenario)
+    nx = n_xi if second_order(scenario) else n_xi + 1
+    z = ca.SX.sym("z", nx)
     u = ca.SX.sym("u", NU)
     p = ca.SX.sym("p", 2)
-    xi, vs_prev, vs = z[:NXI], z[NXI], u[3]
+    xi = z[:n_xi]
     xi_next = INTEGRATORS[conv.integrator](ode, xi, u, dt)
-    dynamics = ca.Function("F", [z, u], [ca.vertcat(xi_next, vs)], ["z", "u"], ["z_next"])
+    if second_order(scenario):
+        z_next = xi_next
+        # The path speed of every reference is the state ṡ; the path input is s̈.
+        sdot_stage = sdot_terminal = xi[7]
+        sddot = u[3]
+    else:
+        z_next = ca.vertcat(xi_next, u[3])
+        # J1's reference pairs ξ_k with v_s,k (0..N-1) or v_s,k−1 (1..N); ξ_N with v_s,N−1 (NOTES.md, item 6).
+        sdot_stage = u[3] if conv.stage_range == "0..N-1" else z[n_xi]
+        sdot_terminal = z[n_xi]
+        sddot = 0
+    dynamics = ca.Function("F", [z, u], [z_next], ["z", "u"], ["z_next"])
 
-    feedforward = conv.input_reference == "feedforward"
-
-    def input_error(s: ca.SX, sdot: ca.SX) -> ca.SX:
-        if not feedforward:
+    def input_error(s: ca.SX, sdot: ca.SX, s_accel: ca.SX, path_input: ca.SX) -> ca.SX:
+        if conv.input_reference == "none":
             return u
-        return u - ca.vertcat(feedforward_forces(scenario.vehicle, path, s, sdot), sdot)
+        tau_ref = feedforward_forces(scenario.vehicle, path, s, sdot, s_accel)
+        return u - ca.vertcat(tau_ref, path_input)
 
     s = xi[6]
-    # J1 (13a): ξ_p from the predicted s and the path speed paired with this state (NOTES.md, item 6).
-    vs_ref = vs if conv.stage_range == "0..N-1" else vs_prev
-    r1 = ca.vertcat(_state_error(xi, path_reference(path, s, vs_ref)), input_error(s, vs))
-    r1_N = _state_error(xi, path_reference(path, s, vs_prev))
-    # J2 (13b): ξ_t from the speed assignment s_r, ṡ_r.
-    r2 = ca.vertcat(_state_error(xi, path_reference(path, p[0], p[1])), input_error(p[0], p[1]))
+    second = second_order(scenario)
+    # J1 (13a): ξ_p from the predicted s; the path input is its own reference (not penalised).
+    r1 = ca.vertcat(_state_error(xi, path_reference(path, s, sdot_stage)),
+                    input_error(s, xi[7] if second else u[3], sddot, u[3]))
+    r1_N = _state_error(xi, path_reference(path, s, sdot_terminal))
+    # J2 (13b): ξ_t from the speed assignment s_r, ṡ_r (at constant ṡ_r: s̈_r = 0).
+    r2 = ca.vertcat(_state_error(xi, path_reference(path, p[0], p[1])),
+                    input_error(p[0], p[1], 0, 0 if second else p[1]))
     r2_N = _state_error(xi, path_reference(path, p[0], p[1]))
 
     def weights(Q, R, P) -> tuple[np.ndarray, np.ndarray]:
         stage = np.tile(np.concatenate([Q, R]), (N, 1))
         terminal = np.asarray(P, dtype=float)
         if conv.stage_range == "1..N":
-            stage[0, :NXI] = 0.0  # ξ_0 is fixed: its stage term drops, ξ_N carries Q as well as P
+            stage[0, :NREF] = 0.0  # ξ_0 is fixed: its stage term drops, ξ_N carries Q as well as P
             terminal = terminal + np.asarray(Q)
         return stage, terminal
 
@@ -156,17 +191,24 @@ def build_problem(scenario: Scenario) -> MOMPCProblem:
         ))
 
     fmax = np.asarray(scenario.force_max)
-    lbu = np.concatenate([-fmax, [conv.vs_min]])
-    ubu = np.concatenate([fmax, [conv.vs_max]])
+    lbx, ubx = np.full(nx, -np.inf), np.full(nx, np.inf)
+    if second:
+        lbu = np.concatenate([-fmax, [-scenario.sddot_max]])
+        ubu = np.concatenate([fmax, [scenario.sddot_max]])
+        lbx[7], ubx[7] = conv.vs_min, conv.vs_max  # forward motion ṡ ≥ 0 as a state bound
+        names = STATE_NAMES + ("sdot",), INPUT_NAMES[:3] + ("sddot",)
+    else:
+        lbu = np.concatenate([-fmax, [conv.vs_min]])
+        ubu = np.concatenate([fmax, [conv.vs_max]])
+        names = STATE_NAMES + ("vs_prev",), INPUT_NAMES
     ocp = OCP(
         N=N, dynamics=dynamics, objectives=tuple(objectives), lbu=lbu, ubu=ubu,
-        lbx=np.full(NX, -np.inf), ubx=np.full(NX, np.inf), np_stage=2,
-        state_names=STATE_NAMES + ("vs_prev",), input_names=INPUT_NAMES,
+        lbx=lbx, ubx=ubx, np_stage=2, state_names=names[0], input_names=names[1],
     )
 
     s_sym = ca.SX.sym("s")
     sdot_r = ca.Function("sdot_r", [s_sym], [speed_rate(path, s_sym, scenario.u_ref)])
-    xi_sym = ca.SX.sym("xi", NXI)
+    xi_sym = ca.SX.sym("xi", NREF)
     eta_err = _state_error(xi_sym, path_reference(path, xi_sym[6], 0))[:3]
     er = ca.Function("Er", [xi_sym], [ca.dot(np.asarray(scenario.K) * eta_err, eta_err)])
     return MOMPCProblem(scenario, ocp, sdot_r, path_function(path), er)

@@ -1,7 +1,8 @@
 """The simulated plant of the closed loop, separate from the controller's model.
 
 By default it integrates the same discretisation h as the controller, for the
-augmented state ξ = (x, s) with the applied v_s. Studies may give it other vehicle
+augmented state ξ = (x, s) (and ṡ under the path dynamics (39)) with the applied
+path input. Studies may give it other vehicle
 parameters, another integrator with sub-steps, or an ocean current (a constant
 inertial-frame drift of the position).
 """
@@ -12,8 +13,9 @@ import casadi as ca
 import numpy as np
 
 from problems.integrators import INTEGRATORS
+from problems.mompc import augmented_ode, state_size
 from problems.scenario import Scenario
-from problems.vehicle import Vehicle, vehicle_ode
+from problems.vehicle import Vehicle
 
 
 class Plant:
@@ -27,14 +29,9 @@ class Plant:
         substeps: int = 1,
         current: tuple[float, float] = (0.0, 0.0),
     ) -> None:
-        vehicle = vehicle or scenario.vehicle
+        ode = augmented_ode(scenario, vehicle, ca.DM([current[0], current[1], 0, 0, 0, 0]))
         step = INTEGRATORS[integrator or scenario.conventions.integrator]
-        drift = ca.DM([current[0], current[1], 0, 0, 0, 0])
-
-        def ode(xi: ca.SX, omega: ca.SX) -> ca.SX:
-            return ca.vertcat(vehicle_ode(vehicle, xi[:6], omega[:3]) + drift, omega[3])
-
-        xi = ca.SX.sym("xi", 7)
+        xi = ca.SX.sym("xi", state_size(scenario))
         omega = ca.SX.sym("omega", 4)
         h = scenario.dt / substeps
         x = xi

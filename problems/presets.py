@@ -57,7 +57,8 @@ class Conventions:
     input_reference  "none" | "feedforward"          penalise ‖ω‖_R (text) or ‖ω − ω_ref‖_R (code)
     stage_range      "0..N-1" | "1..N"               which predicted states carry the stage cost
     speed_reference  "restart" | "clock"             s_r,0 = s(t) at every step, or s_r on its own clock
-    vs_min, vs_max   bounds on v_s                   (16); forward motion needs vs_min ≥ 0
+    vs_min, vs_max   bounds on the path speed        (16); forward motion needs vs_min ≥ 0
+    path_dynamics    "first-order" | "second-order"  ṡ = v_s (10), or s̈ = v_s (39) with ṡ a state
     """
 
     integrator: str
@@ -66,6 +67,7 @@ class Conventions:
     speed_reference: str
     vs_min: float
     vs_max: float
+    path_dynamics: str = "first-order"
 
 
 CONVENTION_PRESETS: dict[str, Conventions] = {
@@ -78,6 +80,9 @@ SWITCH_CHOICES: dict[str, tuple[str, ...]] = {
     "input_reference": ("none", "feedforward"),
     "stage_range": ("0..N-1", "1..N"),
     "speed_reference": ("restart", "clock"),
+    "path_dynamics": ("first-order", "second-order"),
 }
 
 FORCE_MAX = (500.0, 500.0, 500.0)  # Section VI: F_u,max = F_v,max = 500 N, F_r,max = 500 N·m
+# Bound on the path acceleration s̈ under (39); not in the paper: a choice, overridable.
+SDDOT_MAX = 2.0

@@ -18,6 +18,7 @@ from problems.presets import (
     CONVENTION_PRESETS,
     DEFAULT_WEIGHTS,
     FORCE_MAX,
+    SDDOT_MAX,
     SWITCH_CHOICES,
     WEIGHT_PRESETS,
     Conventions,
@@ -52,6 +53,8 @@ class Scenario:
     initial_state: tuple[float, ...]
     initial_s: float
     duration: float
+    initial_sdot: float = 0.0  # ṡ(0) under the path dynamics (39)
+    sddot_max: float = SDDOT_MAX  # |s̈| bound under (39)
     beta: float = 1.0
     K: tuple[float, float, float] = (1.0, 1.0, 1.0)
     alpha: float | None = None  # a fixed WS weight replacing the logistic rule (15)
@@ -143,13 +146,14 @@ def parse_scenario(data: dict, name: str = "scenario") -> Scenario:
         weights = replace(weights, **explicit)
         weights_name += "+custom"
 
-    bounds = _table(data, "bounds", ("force_max", "vs_min", "vs_max"))
+    bounds = _table(data, "bounds", ("force_max", "vs_min", "vs_max", "sddot_max"))
     force_max = _vector("bounds.force_max", bounds.get("force_max", list(FORCE_MAX)), 3, positive=True)
     vs_min = _number("bounds.vs_min", bounds.get("vs_min", conventions.vs_min))
     vs_max = _number("bounds.vs_max", bounds.get("vs_max", conventions.vs_max))
     if vs_min > vs_max:
         raise ScenarioError("bounds.vs_min", f"lower bound {vs_min:g} exceeds bounds.vs_max = {vs_max:g}")
     conventions = replace(conventions, vs_min=vs_min, vs_max=vs_max, **switches)
+    sddot_max = _number("bounds.sddot_max", bounds.get("sddot_max", SDDOT_MAX), positive=True)
 
     alpha = None
     if "alpha" in mpc:
@@ -161,11 +165,18 @@ def parse_scenario(data: dict, name: str = "scenario") -> Scenario:
     epsilon = _number("mpc.epsilon", mpc["epsilon"], nonneg=True) if "epsilon" in mpc else None
     epsilon_rel = _number("mpc.epsilon_rel", mpc["epsilon_rel"], nonneg=True) if "epsilon_rel" in mpc else None
 
-    initial = _table(data, "initial", ("state", "s"))
+    initial = _table(data, "initial", ("state", "s", "sdot"))
     if "state" not in initial:
         raise ScenarioError("initial.state", "required (6 numbers: x, y, psi, u, v, r)")
     state = _vector("initial.state", initial["state"], 6)
     initial_s = _number("initial.s", initial.get("s", 0.0))
+    initial_sdot = _number("initial.sdot", initial.get("sdot", 0.0))
+    if "sdot" in initial and conventions.path_dynamics != "second-order":
+        raise ScenarioError("initial.sdot", "only for mpc.path_dynamics = \"second-order\"")
+    if "sddot_max" in bounds and conventions.path_dynamics != "second-order":
+        raise ScenarioError("bounds.sddot_max", "only for mpc.path_dynamics = \"second-order\"")
+    if not vs_min <= initial_sdot <= vs_max and conventions.path_dynamics == "second-order":
+        raise ScenarioError("initial.sdot", f"{initial_sdot:g} lies outside [bounds.vs_min, bounds.vs_max]")
 
     sim = _table(data, "sim", ("duration",))
     duration = _number("sim.duration", sim.get("duration", 20.0), positive=True)
@@ -176,6 +187,7 @@ def parse_scenario(data: dict, name: str = "scenario") -> Scenario:
         conventions_name=conventions_name, conventions=conventions,
         weights_name=weights_name, weights=weights, force_max=force_max,
         initial_state=state, initial_s=initial_s, duration=duration,
+        initial_sdot=initial_sdot, sddot_max=sddot_max,
         beta=_number("mpc.beta", mpc.get("beta", 1.0), positive=True),
         K=_vector("mpc.K", mpc.get("K", [1.0, 1.0, 1.0]), 3, nonneg=True),
         alpha=alpha, epsilon=epsilon, epsilon_rel=epsilon_rel,

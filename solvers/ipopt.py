@@ -1,9 +1,12 @@
 """IPOPT through CasADi's nlpsol: multiple shooting, exact Hessian, warm start.
 
 The NLP variables are w = (z_0, u_0, z_1, u_1, …, z_N), stage by stage, so the
-KKT matrix IPOPT factorises is banded. The initial state, the stage parameters,
-the objective weights c and the bounds δ are NLP parameters: one nlpsol per OCP
-and per number of objective bounds, built once and reused across closed-loop steps.
+KKT matrix IPOPT factorises is banded; z_0 = x̂ is a fixed variable (IPOPT removes
+it, so the returned z_0 is exact, and its bound multiplier is the multiplier of the
+initial condition). The stage parameters and the objective weights c are NLP
+parameters, the bounds δ enter as constraint bounds: one nlpsol per OCP, per
+"with or without objective bounds" and per cold/warm start, built once and reused
+across closed-loop steps.
 """
 
 from __future__ import annotations

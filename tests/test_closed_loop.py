@@ -38,6 +38,18 @@ def test_every_path_and_preset_runs_and_approaches_the_path(kind, formulation, c
     assert err[-1] < 0.05 and err[-1] < err[0]
 
 
+def test_second_order_path_dynamics_closed_loop():
+    """(39): the loop converges and ṡ, now a state, respects the forward-motion bound."""
+    path, state = PATHS["sinusoid"]
+    pb = build_problem(_scenario(path, state, path_dynamics="second-order"))
+    log = run_closed_loop(pb, IpoptSolver())
+    assert all(r["success"] for r in log.rows[:-1])
+    sdot = log.column("sdot")
+    assert np.all(sdot >= 0.0) and sdot[-1] > 0.1
+    np.testing.assert_allclose(np.diff(sdot), 0.1 * log.column("vs")[:-1], atol=1e-12)
+    assert pb.path_error(np.array([log.rows[-1][k] for k in ("x", "y", "psi", "u", "v", "r", "s", "sdot")])) < 0.05
+
+
 def test_clock_speed_reference_runs_on_its_own():
     path, state = PATHS["sinusoid"]
     pb = build_problem(_scenario(path, state, speed_reference="clock"))

@@ -1,5 +1,7 @@
 """The IPOPT backend: KKT conditions computed from the problem, closed loop, Theorem 1, failures."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -7,6 +9,7 @@ from bench.closed_loop import run_closed_loop
 from bench.kkt import kkt_report
 from bench.metrics import summarize
 from bench.theorem1 import theorem1_case
+from problems.mompc import build_problem
 from problems.ocp import Guess, Scalarization
 from solvers.ipopt import IpoptSolver
 from tests.conftest import problem_for
@@ -42,6 +45,39 @@ def test_solutions_satisfy_kkt_computed_from_the_problem(name):
     assert r2.success
     report = kkt_report(pb.ocp, z0, P, lo, r2.U, r2.nu)
     assert report.worst <= 1e-6, report
+
+
+def _second_order(name):
+    pb = problem_for(name)
+    conv = replace(pb.scenario.conventions, path_dynamics="second-order")
+    return problem_for(name, conventions=conv)
+
+
+@pytest.mark.parametrize("name", ["paper-ws", "paper-lo", "authors-ws"])
+def test_second_order_path_dynamics_kkt_and_state_bound(name):
+    """(39): ṡ is a state bounded by [vs_min, vs_max], s̈ the input."""
+    pb = _second_order(name)
+    z0, P, cold = _start(pb)
+    assert pb.ocp.nx == 8 and z0[7] == 0.0
+    solver = IpoptSolver(TIGHT)
+    for scal in (Scalarization((0.6, 0.4)), Scalarization((1.0, 0.0))):
+        r = solver.solve(pb.ocp, z0, P, scal, cold)
+        assert r.success
+        np.testing.assert_allclose(np.diff(r.Z[:, 7]), pb.scenario.dt * r.U[:, 3], atol=1e-9)
+        assert np.all(r.Z[:, 7] >= pb.scenario.conventions.vs_min)
+        assert kkt_report(pb.ocp, z0, P, scal, r.U).worst <= 1e-6
+
+
+def test_second_order_state_bound_is_checked_by_the_kkt_residual():
+    """With ṡ held at its bound, dropping the state-bound multipliers would leave a residual."""
+    pb = _second_order("paper-ws")
+    pb = build_problem(pb.scenario.with_(conventions=replace(pb.scenario.conventions, vs_max=0.3)))
+    z0, P, cold = _start(pb)
+    scal = Scalarization((0.6, 0.4))
+    r = IpoptSolver(TIGHT).solve(pb.ocp, z0, P, scal, cold)
+    assert r.success and np.isclose(r.Z[1:, 7], 0.3, atol=1e-7).any()
+    assert kkt_report(pb.ocp, z0, P, scal, r.U).worst <= 1e-6
+    assert kkt_report(pb.ocp, z0, P, scal, r.U, active_tol=0.0).worst > 1e-4
 
 
 def test_kkt_check_can_fail():
