@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bench.closed_loop import ClosedLoopLog
-from bench.metrics import path_errors
+from bench.metrics import convergence_time, integrated_path_error, mean_surge_last
 
 CONVERGED_M = 0.05  # path error below which the vehicle counts as on the path [m]
 PERPENDICULAR_DEG = 60.0  # "almost perpendicular": approach angle at least this [deg]
@@ -19,24 +19,6 @@ MOVING_MPS = 0.05  # samples slower than this have no meaningful course [m/s]
 SURGE_TOL_MPS = 0.05  # |mean surge over the last 5 s − u_r| for "settles at u_r" [m/s]
 BOUND_TOL = 1e-9  # relative slack when checking the input bounds
 MONOTONE_RTOL = 1e-6  # J1*_{k+1} > J1*_k (1 + rtol) + 1e-9 counts as an increase
-
-
-def convergence_time(log: ClosedLoopLog, threshold: float = CONVERGED_M) -> float | None:
-    """First time after which the path error stays below ``threshold`` (None: never)."""
-    err = path_errors(log)
-    t = log.column("t")
-    above = np.nonzero(~(err < threshold))[0]
-    if above.size == 0:
-        return float(t[0])
-    if above[-1] == len(err) - 1:
-        return None
-    return float(t[above[-1] + 1])
-
-
-def integrated_path_error(log: ClosedLoopLog) -> float:
-    """∫ ‖(x, y) − p(s)‖ dt over the run [m·s] (trapezoidal rule)."""
-    err, t = path_errors(log), log.column("t")
-    return float(np.sum(0.5 * (err[1:] + err[:-1]) * np.diff(t)))
 
 
 def approach_angle_deg(log: ClosedLoopLog) -> float:
@@ -54,16 +36,13 @@ def approach_angle_deg(log: ClosedLoopLog) -> float:
     return float(np.mean(angles)) if angles else float("nan")
 
 
-def mean_surge_last(log: ClosedLoopLog, seconds: float = 5.0) -> float:
-    t = log.column("t")
-    return float(np.mean(log.column("u")[t >= t[-1] - seconds]))
-
-
 def bound_violation(log: ClosedLoopLog) -> float:
-    """Largest violation of the input bounds by an applied input (0 when none)."""
+    """Largest violation of an input bound by an applied input, relative to max(1, |bound|)."""
     ocp = log.problem.ocp
     U = np.array([[r["Fu"], r["Fv"], r["Fr"], r["vs"]] for r in log.rows[:-1]])
-    return float(max(0.0, np.max(U - ocp.ubu), np.max(ocp.lbu - U)))
+    over = (U - ocp.ubu) / np.maximum(1.0, np.abs(ocp.ubu))
+    under = (ocp.lbu - U) / np.maximum(1.0, np.abs(ocp.lbu))
+    return float(max(0.0, np.max(over), np.max(under)))
 
 
 def increases(values: np.ndarray) -> tuple[int, float]:
@@ -91,7 +70,7 @@ class Claim:
 def ws_claims(logs: dict[float, ClosedLoopLog], conventions: str) -> list[Claim]:
     """The WS claims of Section VI-A from one run per β (β = 1 among them)."""
     betas = sorted(logs)
-    conv = {b: convergence_time(logs[b]) for b in betas}
+    conv = {b: convergence_time(logs[b], CONVERGED_M) for b in betas}
     angles = {b: approach_angle_deg(logs[b]) for b in betas}
     fmt_t = lambda t: "never" if t is None else f"{t:.1f} s"
     b1 = logs[1.0]
@@ -116,13 +95,13 @@ def ws_claims(logs: dict[float, ClosedLoopLog], conventions: str) -> list[Claim]
         Claim("WS (β = 1): surge settles at u_r", conventions, f"mean surge over the last 5 s = {surge:.3f} m/s",
               f"|ū − u_r| ≤ {SURGE_TOL_MPS} m/s, u_r = {u_ref:g}", abs(surge - u_ref) <= SURGE_TOL_MPS),
         Claim("WS (β = 1): thrusts and v_s within their bounds", conventions, f"largest violation {viol:.2e}",
-              f"≤ {BOUND_TOL:g} (relative to the bound)", viol <= BOUND_TOL * 500),
+              f"≤ {BOUND_TOL:g} relative to max(1, |bound|)", viol <= BOUND_TOL),
     ]
 
 
 def lo_claims(log: ClosedLoopLog, conventions: str) -> list[Claim]:
     """The LO claims of Section VI-B."""
-    t_conv = convergence_time(log)
+    t_conv = convergence_time(log, CONVERGED_M)
     angle = approach_angle_deg(log)
     surge = mean_surge_last(log)
     u_ref = log.problem.scenario.u_ref

@@ -6,13 +6,13 @@ Bad input ends with one line ``error: <field>: <what is wrong>`` on stderr and e
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import sys
-from typing import Any, NoReturn, Sequence
+from pathlib import Path
+from typing import NoReturn, Sequence
 
 import numpy as np
 
+from bench.serialize import dumps
 from problems.errors import ScenarioError
 
 
@@ -20,22 +20,6 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:  # one line, no usage dump
         print(f"error: {message}", file=sys.stderr)
         raise SystemExit(2)
-
-
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (np.floating, float)):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.bool_):
-        return bool(value)
-    return value
 
 
 def _setup(args: argparse.Namespace):
@@ -55,24 +39,23 @@ def cmd_solve(args: argparse.Namespace) -> int:
     xi = problem.initial_xi()
     d = controller.decide(xi, 0.0, xi[6])
     s_r, sdot_r = d.P[:, 0], d.P[:, 1]
-    r = d.result
+    r = d.result  # the last stage's iterate, also when it failed
     out = {
         "status": d.status, "success": d.success, "solver": args.solver,
         "formulation": scenario.formulation, "conventions": scenario.conventions_name,
-        "J1": r.J[0] if r else None, "J2": r.J[1] if r else None, "objective": r.objective if r else None,
+        "J1": r.J[0], "J2": r.J[1], "objective": r.objective,
         "alpha": d.alpha, "nu": d.nu, "J1_star": d.J1_star, "delta": d.delta,
-        "U": r.U if r else None, "X": r.Z[:, : len(xi)] if r else None,
+        "U": r.U, "X": r.Z[:, : len(xi)],
         "s_r": s_r, "sdot_r": sdot_r, "iterations": d.iterations, "solve_time_s": d.solve_time_s,
         "stages": d.stages,
     }
     if args.json:
-        print(json.dumps(_jsonable(out)))
+        print(dumps(out))
     else:
         print(f"{args.solver} {scenario.formulation} ({scenario.conventions_name}): {d.status}, "
               f"{d.iterations} iterations, {1e3 * d.solve_time_s:.2f} ms")
-        if r is not None:
-            print(f"  J1 = {r.J[0]:.6g}, J2 = {r.J[1]:.6g}, objective = {r.objective:.6g}")
-            print(f"  omega_0 = {np.array2string(r.U[0], precision=4)}")
+        print(f"  J1 = {r.J[0]:.6g}, J2 = {r.J[1]:.6g}, objective = {r.objective:.6g}")
+        print(f"  omega_0 = {np.array2string(r.U[0], precision=4)}")
         if d.alpha is not None:
             print(f"  alpha = {d.alpha:.6g}")
         if d.nu is not None:
@@ -80,15 +63,28 @@ def cmd_solve(args: argparse.Namespace) -> int:
     return 0 if d.success else 1
 
 
+def _output_dir(value: str) -> Path:
+    """Create the output directory up front, so that a bad --out fails before any work."""
+    out = Path(value)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise ScenarioError("--out", f"{value} exists and is not a directory") from None
+    except OSError as exc:
+        raise ScenarioError("--out", f"cannot create {value}: {exc.strerror}") from None
+    return out
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     from bench.closed_loop import run_closed_loop, stderr_progress, write_run
 
     scenario, problem, controller = _setup(args)
+    out = _output_dir(args.out)
     print(f"simulating {scenario.name}: {scenario.formulation}, {scenario.conventions_name} conventions, "
           f"{scenario.steps} steps with {args.solver}", file=sys.stderr)
     log = run_closed_loop(problem, controller.solver, progress=stderr_progress(scenario.name))
-    summary = write_run(log, args.out)
-    print(json.dumps(_jsonable(summary), indent=2))
+    summary = write_run(log, out)
+    print(dumps(summary, indent=2))
     return 0
 
 
@@ -97,7 +93,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from solvers import make_solver
 
     make_solver(args.solver)  # an unknown name fails before any work
-    reproduce(args.out, solver_name=args.solver, duration=args.duration)
+    if not args.duration > 0:
+        raise ScenarioError("--duration", f"must be > 0, got {args.duration:g}")
+    reproduce(_output_dir(args.out), solver_name=args.solver, duration=args.duration)
     return 0
 
 

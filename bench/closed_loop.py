@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import json
 import math
 import sys
 from dataclasses import dataclass
@@ -14,13 +13,15 @@ import numpy as np
 
 from bench.controller import MOMPCController
 from bench.metrics import summarize
+from bench.serialize import write_json
 from problems.mompc import MOMPCProblem
 from problems.plant import Plant
 from solvers import Solver
 
 TRAJECTORY_COLUMNS = (
     "t", "x", "y", "psi", "u", "v", "r", "s", "Fu", "Fv", "Fr", "vs",
-    "alpha", "nu", "J1", "J2", "J1_star", "delta", "solve_time_s", "iterations", "status", "success", "sdot",
+    "alpha", "nu", "J1", "J2", "solve_time_s", "status", "success",
+    "J1_star", "delta", "iterations", "sdot",  # beyond the contract's columns: appended
 )
 
 
@@ -56,7 +57,7 @@ def run_closed_loop(
         s_r0 = xi[6] if sc.conventions.speed_reference == "restart" else s_clock
         d = controller.decide(xi, vs_prev, s_r0)
         row = _state_row(k * sc.dt, xi)
-        J = d.result.J if d.result is not None else (np.nan, np.nan)
+        J = d.result.J if d.success else (np.nan, np.nan)  # the objectives of the applied plan
         row.update(
             Fu=d.omega[0], Fv=d.omega[1], Fr=d.omega[2], vs=d.omega[3], alpha=d.alpha, nu=d.nu,
             J1=float(J[0]), J2=float(J[1]), J1_star=d.J1_star, delta=d.delta,
@@ -100,7 +101,7 @@ def write_run(log: ClosedLoopLog, out_dir: str | FsPath, label: str | None = Non
         for row in log.rows:
             writer.writerow({k: _cell(row.get(k)) for k in TRAJECTORY_COLUMNS})
     summary = summarize(log)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_json(out / "summary.json", summary)
     s = log.column("s")
     s_grid = np.linspace(min(0.0, np.nanmin(s)) - 0.5, np.nanmax(s) + 1.0, 600)
     with open(out / "path.csv", "w", newline="") as fh:
@@ -120,7 +121,7 @@ def write_run(log: ClosedLoopLog, out_dir: str | FsPath, label: str | None = Non
         "horizon": sc.horizon, "dt": sc.dt, "weights": sc.weights_name,
         "path": {"type": sc.path.kind, **sc.path.params},
     }
-    (out / "run.json").write_text(json.dumps(meta, indent=2) + "\n")
+    write_json(out / "run.json", meta)
     return summary
 
 

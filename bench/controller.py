@@ -23,7 +23,7 @@ class Decision:
     omega: np.ndarray  # input applied on [t, t + dt)
     success: bool
     status: str
-    result: SolveResult | None  # the final stage's solution (None when a failure fell back)
+    result: SolveResult  # the last stage solved (its iterate, when it failed)
     P: np.ndarray  # stage parameters (s_r, ṡ_r)
     alpha: float | None = None
     nu: float | None = None
@@ -62,45 +62,61 @@ class MOMPCController:
             return self.problem.cold_start(z0, P)
         return previous.shifted()
 
+    def _solve(self, z0: np.ndarray, P: np.ndarray, scal: Scalarization, guess: Guess) -> SolveResult:
+        """One backend call; an exception inside the backend becomes a failure status."""
+        try:
+            return self.solver.solve(self.problem.ocp, z0, P, scal, guess)
+        except Exception as exc:  # noqa: BLE001 - a backend's bug must not end a closed loop
+            ocp = self.problem.ocp
+            status = f"error: {type(exc).__name__}: {exc}".splitlines()[0]
+            return SolveResult(self.solver.name, status, False, guess.Z, guess.U,
+                               np.full(len(ocp.objectives), np.nan), float("nan"), 0, 0.0,
+                               np.zeros((ocp.N + 1, ocp.nx)), np.zeros((ocp.N, ocp.nu)),
+                               np.zeros((ocp.N + 1, ocp.nx)), np.array([]))
+
     def decide(self, xi: np.ndarray, vs_prev: float, s_r0: float) -> Decision:
         """Solve the MOMPC problem at state ξ; s_r0 starts the speed reference."""
-        pb, ocp = self.problem, self.problem.ocp
+        pb = self.problem
         z0 = pb.augment(xi, vs_prev)
         P = pb.stage_parameters(s_r0)
         if pb.scenario.formulation == "ws":
             alpha = pb.logistic_alpha(xi)
-            r = self.solver.solve(ocp, z0, P, Scalarization((alpha, 1.0 - alpha)), self._guess(self._plan, z0, P))
+            r = self._solve(z0, P, Scalarization((alpha, 1.0 - alpha)), self._guess(self._plan, z0, P))
             return self._finish(r, P, [_stage_record("ws", r)], alpha=alpha)
 
-        r1 = self.solver.solve(ocp, z0, P, Scalarization((1.0, 0.0)), self._guess(self._stage1, z0, P))
+        r1 = self._solve(z0, P, Scalarization((1.0, 0.0)), self._guess(self._stage1, z0, P))
         stages = [_stage_record("lo1", r1)]
         if not r1.success:
-            return self._fallback(P, stages, f"stage 1: {r1.status}")
+            if self._stage1 is not None:
+                self._stage1 = self._stage1.shifted()
+            return self._fallback(r1, P, stages, f"stage 1: {r1.status}")
         self._stage1 = r1.as_guess()
         J1_star = float(r1.J[0])
         delta = pb.scenario.lo_delta(J1_star)
         # Stage 2 starts from the stage-1 solution; multipliers from the previous stage-2 solve.
         prev = self._plan.shifted() if self._plan is not None else None
         guess = Guess(r1.Z, r1.U, *(() if prev is None else (prev.lam_dyn, prev.lam_u, prev.lam_z, prev.nu)))
-        r2 = self.solver.solve(ocp, z0, P, Scalarization((0.0, 1.0), ((0, delta),)), guess)
+        r2 = self._solve(z0, P, Scalarization((0.0, 1.0), ((0, delta),)), guess)
         stages.append(_stage_record("lo2", r2))
         return self._finish(r2, P, stages, J1_star=J1_star, delta=delta)
 
     def _finish(self, r: SolveResult, P: np.ndarray, stages: list[dict], **extra) -> Decision:
         if not r.success:
-            return self._fallback(P, stages, r.status, **extra)
+            return self._fallback(r, P, stages, r.status, **extra)
         self._plan = r.as_guess()
         nu = float(r.nu[0]) if len(r.nu) else None
         return Decision(r.U[0].copy(), True, r.status, r, P, nu=nu, stages=stages, **extra)
 
-    def _fallback(self, P: np.ndarray, stages: list[dict], status: str, **extra) -> Decision:
-        """A failed solve: apply the first input of the shifted previous plan, clipped to the bounds."""
+    def _fallback(self, r: SolveResult, P: np.ndarray, stages: list[dict], status: str, **extra) -> Decision:
+        """A failed solve: apply the first input of the shifted previous plan, clipped to the bounds.
+
+        Before any plan exists, the cold start's first input (zero forces, the nominal path input).
+        """
         ocp = self.problem.ocp
         if self._plan is not None:
             self._plan = self._plan.shifted()
             omega = self._plan.U[0]
         else:
-            omega = np.zeros(ocp.nu)
-            omega[3] = P[0, 1]
+            omega = self.problem.nominal_inputs(P)[0]
         omega = np.clip(omega, ocp.lbu, ocp.ubu)
-        return Decision(omega, False, status, None, P, stages=stages, **extra)
+        return Decision(omega, False, status, r, P, stages=stages, **extra)

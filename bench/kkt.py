@@ -11,8 +11,9 @@ residual ‖U − Π(U − ∇L)‖∞, Π the projection onto the input box: it
 threshold for "active", and it is zero exactly at a KKT point. State bounds
 lbx ≤ z_k ≤ ubx (k ≥ 1) are general constraints of U: their multipliers μ ≥ 0 are
 estimated by non-negative least squares on the components of ∇L that no input
-bound holds, over the state bounds active within ``active_tol``. Gradients come by
-AD of the rollout.
+bound holds, over the state bounds active within ``active_tol``; the multipliers ν of
+the objective bounds likewise when they are not given, so that a solver's ν can be
+checked against the problem's. Gradients come by AD of the rollout.
 """
 
 from __future__ import annotations
@@ -34,7 +35,8 @@ class KKTReport:
     complementarity: float  # max_j |ν_j (J_j − δ_j)| / max(1, |δ_j|)
     dual_feasibility: float  # max(0, −min ν_j)
     gradient_norm: float  # ‖∇f‖∞
-    state_violation: float = 0.0  # max violation of the state bounds
+    state_violation: float  # max violation of the state bounds
+    nu: np.ndarray  # the objective-bound multipliers used: given, or estimated from the problem
 
     @property
     def worst(self) -> float:
@@ -42,11 +44,15 @@ class KKTReport:
                    self.complementarity, self.dual_feasibility, self.state_violation)
 
 
+_GRADIENTS: dict[int, tuple[OCP, ca.Function]] = {}  # single-shooting functions by OCP
+
+
 def objective_gradients(ocp: OCP, x0: np.ndarray, P: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, ...]:
     """(J_i(U), ∇_U J_i(U), z_1 … z_N, ∂(z_1 … z_N)/∂U), U flattened stage by stage."""
-    key = "_single_shooting_grad"
-    fun = ocp.__dict__.get(key)
-    if fun is None:
+    cached = _GRADIENTS.get(id(ocp))
+    if cached is not None and cached[0] is ocp:
+        fun = cached[1]
+    else:
         Us = ca.SX.sym("U", ocp.nu, ocp.N)
         z0 = ca.SX.sym("z0", ocp.nx)
         Ps = ca.SX.sym("P", ocp.np_stage, ocp.N + 1)
@@ -56,7 +62,7 @@ def objective_gradients(ocp: OCP, x0: np.ndarray, P: np.ndarray, U: np.ndarray) 
         J = ca.vertcat(*ocp.objective_expressions(ca.horzcat(*Z), Us, Ps))
         states = ca.vertcat(*Z[1:])
         fun = ca.Function("grad", [z0, Us, Ps], [J, ca.jacobian(J, ca.vec(Us)), states, ca.jacobian(states, ca.vec(Us))])
-        object.__setattr__(ocp, key, fun)
+        _GRADIENTS[id(ocp)] = (ocp, fun)
     return tuple(np.asarray(v) for v in fun(x0, U.T, P.T))
 
 
@@ -71,39 +77,52 @@ def kkt_report(
     ocp: OCP, x0: np.ndarray, P: np.ndarray, scal: Scalarization, U: np.ndarray,
     nu: np.ndarray | None = None, active_tol: float = 1e-6,
 ) -> KKTReport:
-    """KKT residuals of ``scal`` at inputs U with objective-bound multipliers ν."""
+    """KKT residuals of ``scal`` at inputs U.
+
+    ν, the multipliers of the objective bounds, are taken as given (to check a
+    solver's ν) or, with ``nu=None``, estimated from the problem like the
+    state-bound multipliers (``KKTReport.nu``).
+    """
     J, G, Zs, dZ = objective_gradients(ocp, x0, P, U)
     J = J.ravel()
-    c = np.asarray(scal.weights, dtype=float)
-    grad_f = c @ G
+    grad_f = np.asarray(scal.weights, dtype=float) @ G
     grad_L = grad_f.copy()
-    nu = np.zeros(len(scal.bounds)) if nu is None else np.asarray(nu, dtype=float)
-    cons, comp = [0.0], [0.0]
-    for (j, delta), nu_j in zip(scal.bounds, nu):
-        grad_L += nu_j * G[j]
-        scale = max(1.0, abs(delta))
-        cons.append(max(0.0, J[j] - delta) / scale)
-        comp.append(abs(nu_j * (J[j] - delta)) / scale)
-    u = U.ravel()
-    lb = np.tile(ocp.lbu, ocp.N)
-    ub = np.tile(ocp.ubu, ocp.N)
-    zs = Zs.ravel()
+    u, zs = U.ravel(), Zs.ravel()
+    lb, ub = np.tile(ocp.lbu, ocp.N), np.tile(ocp.ubu, ocp.N)
     lbx, ubx = np.tile(ocp.lbx, ocp.N), np.tile(ocp.ubx, ocp.N)
-    state_violation = float(max(0.0, np.max(lbx - zs), np.max(zs - ubx)))
-    # Active state bounds, as constraints c(U) ≤ 0 with gradients ∓∂z/∂U.
-    rows = [-dZ[i] for i in np.nonzero(_near(zs, lbx, active_tol))[0]]
+    deltas = np.array([d for _, d in scal.bounds])
+    J_bounded = np.array([J[j] for j, _ in scal.bounds])
+    # Constraints c(U) ≤ 0 whose multipliers are estimated: active objective bounds (when ν is not
+    # given) and active state bounds, with gradients ∇J_j and ∓∂z/∂U.
+    rows, n_obj_rows = [], 0
+    if nu is None:
+        obj_active = _near(J_bounded, deltas, active_tol) | (J_bounded > deltas)
+        rows += [G[j] for (j, _), on in zip(scal.bounds, obj_active) if on]
+        n_obj_rows = len(rows)
+    else:
+        nu = np.asarray(nu, dtype=float)
+        grad_L += nu @ G[[j for j, _ in scal.bounds]] if len(nu) else 0.0
+    rows += [-dZ[i] for i in np.nonzero(_near(zs, lbx, active_tol))[0]]
     rows += [dZ[i] for i in np.nonzero(_near(zs, ubx, active_tol))[0]]
+    mult = np.zeros(len(rows))
     if rows:
         A = np.array(rows)
-        held = _near(u, lb, active_tol) | _near(u, ub, active_tol)
-        mu, _ = nnls(A[:, ~held].T, -grad_L[~held])
-        grad_L = grad_L + A.T @ mu
+        free = ~(_near(u, lb, active_tol) | _near(u, ub, active_tol))  # components no input bound holds
+        mult, _ = nnls(A[:, free].T, -grad_L[free])
+        grad_L = grad_L + A.T @ mult
+    if nu is None:
+        nu = np.zeros(len(scal.bounds))
+        nu[np.nonzero(obj_active)[0]] = mult[:n_obj_rows]
+    scale = np.maximum(1.0, np.abs(deltas))
     natural = u - np.clip(u - grad_L, lb, ub)
     gnorm = float(np.max(np.abs(grad_f)))
     return KKTReport(
         stationarity=float(np.max(np.abs(natural))) / max(1.0, gnorm),
         bound_violation=float(max(0.0, np.max(lb - u), np.max(u - ub))),
-        constraint_violation=max(cons), complementarity=max(comp),
-        dual_feasibility=float(max(0.0, -np.min(nu))) if nu.size else 0.0,
-        gradient_norm=gnorm, state_violation=state_violation,
+        constraint_violation=float(np.max(np.maximum(0.0, J_bounded - deltas) / scale, initial=0.0)),
+        complementarity=float(np.max(np.abs(nu * (J_bounded - deltas)) / scale, initial=0.0)),
+        dual_feasibility=float(max(0.0, -np.min(nu, initial=0.0))),
+        gradient_norm=gnorm,
+        state_violation=float(max(0.0, np.max(lbx - zs), np.max(zs - ubx))),
+        nu=nu,
     )

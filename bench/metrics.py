@@ -11,12 +11,36 @@ if TYPE_CHECKING:
 
 
 def path_errors(log: "ClosedLoopLog") -> np.ndarray:
-    """‖(x, y) − p(s)‖ at every logged time."""
-    pb = log.problem
-    return np.array([
-        np.hypot(r["x"] - p[0], r["y"] - p[1]) if np.isfinite(r["s"]) else np.nan
-        for r in log.rows for p in [pb.path_point(r["s"]) if np.isfinite(r["s"]) else (np.nan, np.nan)]
-    ])
+    """‖(x, y) − p(s)‖ at every logged time (NaN where the state is not finite)."""
+    errors = []
+    for r in log.rows:
+        xi = np.array([r["x"], r["y"], r["s"]])
+        errors.append(log.problem.path_error(np.array([*xi[:2], 0, 0, 0, 0, xi[2]])) if np.all(np.isfinite(xi)) else np.nan)
+    return np.array(errors)
+
+
+def convergence_time(log: "ClosedLoopLog", threshold: float) -> float | None:
+    """First time after which the path error stays below ``threshold`` (None: never)."""
+    err = path_errors(log)
+    t = log.column("t")
+    above = np.nonzero(~(err < threshold))[0]
+    if above.size == 0:
+        return float(t[0])
+    if above[-1] == len(err) - 1:
+        return None
+    return float(t[above[-1] + 1])
+
+
+def integrated_path_error(log: "ClosedLoopLog") -> float:
+    """∫ ‖(x, y) − p(s)‖ dt over the run [m·s] (trapezoidal rule)."""
+    err, t = path_errors(log), log.column("t")
+    return float(np.sum(0.5 * (err[1:] + err[:-1]) * np.diff(t)))
+
+
+def mean_surge_last(log: "ClosedLoopLog", seconds: float = 5.0) -> float:
+    """Mean surge velocity u over the last ``seconds`` of the run [m/s]."""
+    t = log.column("t")
+    return float(np.mean(log.column("u")[t >= t[-1] - seconds]))
 
 
 def summarize(log: "ClosedLoopLog") -> dict:
@@ -29,9 +53,7 @@ def summarize(log: "ClosedLoopLog") -> dict:
     second = log.problem.scenario.conventions.path_dynamics == "second-order"
     vs = log.column("sdot") if second else log.column("vs")[:-1]
     times = log.column("solve_time_s")[:-1]
-    T = t[-1]
-    second_half = t >= T / 2
-    last5 = t >= T - 5.0
+    second_half = t >= t[-1] / 2
 
     def stat(values: np.ndarray, fn) -> float | None:
         values = values[np.isfinite(values)]
@@ -42,7 +64,7 @@ def summarize(log: "ClosedLoopLog") -> dict:
         "failed_steps": int(sum(not r["success"] for r in applied)),
         "final_path_error": float(err[-1]),
         "rms_path_error_second_half": float(np.sqrt(np.mean(err[second_half] ** 2))),
-        "mean_surge_last_5s": float(np.mean(log.column("u")[last5])),
+        "mean_surge_last_5s": mean_surge_last(log, 5.0),
         "max_abs_force": stat(np.abs(forces).ravel(), np.max),
         "min_vs": stat(vs, np.min),
         "median_solve_time_s": stat(times, np.median),

@@ -18,8 +18,9 @@ import time
 from dataclasses import replace
 from pathlib import Path as FsPath
 
-from bench.claims import convergence_time, increases, lo_claims, mean_surge_last, ws_claims
+from bench.claims import CONVERGED_M, increases, lo_claims, ws_claims
 from bench.closed_loop import ClosedLoopLog, run_closed_loop, stderr_progress, write_run
+from bench.metrics import convergence_time, mean_surge_last
 from problems.mompc import build_problem
 from problems.scenario import DEFAULT_EPSILON_REL, Scenario, parse_scenario
 from solvers import make_solver
@@ -57,7 +58,7 @@ def reproduce(out: str | FsPath, solver_name: str = "ipopt", duration: float = 2
 
     def experiment(label: str, log: ClosedLoopLog, purpose: str) -> None:
         n_inc, _ = increases(log.column("J1_star")[:-1])
-        t_conv = convergence_time(log)
+        t_conv = convergence_time(log, CONVERGED_M)
         sc = log.problem.scenario
         experiments.append({
             "run": label, "purpose": purpose, "formulation": sc.formulation, "conventions": sc.conventions_name,

@@ -121,11 +121,16 @@ class MOMPCProblem:
         """‖(x, y) − p(s)‖."""
         return float(np.linalg.norm(np.asarray(xi[:2]) - self.path_point(xi[6])))
 
-    def cold_start(self, z0: np.ndarray, P: np.ndarray) -> Guess:
-        """Zero forces and v_s = ṡ_r (clipped to its bounds; s̈ = 0 under (39)), states rolled out from z0."""
+    def nominal_inputs(self, P: np.ndarray) -> np.ndarray:
+        """Zero forces and v_s = ṡ_r (clipped to its bounds; s̈ = 0 under (39)), (N, 4)."""
         U = np.zeros((self.ocp.N, NU))
         if not second_order(self.scenario):
             U[:, 3] = np.clip(P[: self.ocp.N, 1], self.ocp.lbu[3], self.ocp.ubu[3])
+        return U
+
+    def cold_start(self, z0: np.ndarray, P: np.ndarray) -> Guess:
+        """The nominal inputs with the states rolled out from z0."""
+        U = self.nominal_inputs(P)
         return Guess(self.ocp.rollout(z0, U), U)
 
 
@@ -134,6 +139,8 @@ def build_problem(scenario: Scenario) -> MOMPCProblem:
     conv = scenario.conventions
     N, dt, path, W = scenario.horizon, scenario.dt, scenario.path, scenario.weights
     ode = augmented_ode(scenario)
+    s_sym = ca.SX.sym("s")
+    sdot_r = ca.Function("sdot_r", [s_sym], [speed_rate(path, s_sym, scenario.u_ref)])
     n_xi = state_size(scenario)
     nx = n_xi if second_order(scenario) else n_xi + 1
     z = ca.SX.sym("z", nx)
@@ -162,13 +169,22 @@ def build_problem(scenario: Scenario) -> MOMPCProblem:
 
     s = xi[6]
     second = second_order(scenario)
+    # Where ω_k's feed-forward reference is taken: at the state it starts from (0..N-1), or, when
+    # ω_k is paired with the state ξ_k+1 it produced (1..N), there: s_k+1 from the dynamics and
+    # s_r,k+1 = s_r,k + dt ṡ_r,k from the speed-reference recursion, both exact and stage-local.
+    if conv.stage_range == "1..N":
+        s_in, sdot_in = xi_next[6], (xi_next[7] if second else u[3])
+        sr_in = p[0] + dt * p[1]
+        sdr_in = sdot_r(sr_in)
+    else:
+        s_in, sdot_in = s, (xi[7] if second else u[3])
+        sr_in, sdr_in = p[0], p[1]
     # J1 (13a): ξ_p from the predicted s; the path input is its own reference (not penalised).
-    r1 = ca.vertcat(_state_error(xi, path_reference(path, s, sdot_stage)),
-                    input_error(s, xi[7] if second else u[3], sddot, u[3]))
+    r1 = ca.vertcat(_state_error(xi, path_reference(path, s, sdot_stage)), input_error(s_in, sdot_in, sddot, u[3]))
     r1_N = _state_error(xi, path_reference(path, s, sdot_terminal))
     # J2 (13b): ξ_t from the speed assignment s_r, ṡ_r (at constant ṡ_r: s̈_r = 0).
     r2 = ca.vertcat(_state_error(xi, path_reference(path, p[0], p[1])),
-                    input_error(p[0], p[1], 0, 0 if second else p[1]))
+                    input_error(sr_in, sdr_in, 0, 0 if second else sdr_in))
     r2_N = _state_error(xi, path_reference(path, p[0], p[1]))
 
     def weights(Q, R, P) -> tuple[np.ndarray, np.ndarray]:
@@ -206,8 +222,6 @@ def build_problem(scenario: Scenario) -> MOMPCProblem:
         lbx=lbx, ubx=ubx, np_stage=2, state_names=names[0], input_names=names[1],
     )
 
-    s_sym = ca.SX.sym("s")
-    sdot_r = ca.Function("sdot_r", [s_sym], [speed_rate(path, s_sym, scenario.u_ref)])
     xi_sym = ca.SX.sym("xi", NREF)
     eta_err = _state_error(xi_sym, path_reference(path, xi_sym[6], 0))[:3]
     er = ca.Function("Er", [xi_sym], [ca.dot(np.asarray(scenario.K) * eta_err, eta_err)])

@@ -18,6 +18,7 @@ here knows what the states mean; the problem side fills it in.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import casadi as ca
 import numpy as np
@@ -57,9 +58,6 @@ class OCP:
     def nu(self) -> int:
         return self.dynamics.size1_in(1)
 
-    def objective_index(self, name: str) -> int:
-        return [o.name for o in self.objectives].index(name)
-
     def objective_expressions(self, Z: ca.SX, U: ca.SX, P: ca.SX) -> list[ca.SX]:
         """J_i as expressions of Z (nx × N+1), U (nu × N), P (np × N+1), columns per stage."""
         values = []
@@ -83,16 +81,12 @@ class OCP:
             Z.append(np.asarray(self.dynamics(Z[-1], u)).ravel())
         return np.array(Z)
 
-    @property
+    @cached_property
     def _objective_function(self) -> ca.Function:
-        cached = self.__dict__.get("_Jfun")
-        if cached is None:
-            Z = ca.SX.sym("Z", self.nx, self.N + 1)
-            U = ca.SX.sym("U", self.nu, self.N)
-            P = ca.SX.sym("P", self.np_stage, self.N + 1)
-            cached = ca.Function("J", [Z, U, P], [ca.vertcat(*self.objective_expressions(Z, U, P))])
-            object.__setattr__(self, "_Jfun", cached)
-        return cached
+        Z = ca.SX.sym("Z", self.nx, self.N + 1)
+        U = ca.SX.sym("U", self.nu, self.N)
+        P = ca.SX.sym("P", self.np_stage, self.N + 1)
+        return ca.Function("J", [Z, U, P], [ca.vertcat(*self.objective_expressions(Z, U, P))])
 
 
 @dataclass(frozen=True)

@@ -41,6 +41,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from problems.errors import ScenarioError
+from problems.validate import number as _number
 
 Point = tuple[float, float]
 Points = tuple[Point, ...]
@@ -132,7 +133,10 @@ class Waypoints(Path):
         pts = np.asarray(self.points, dtype=float)
         if len(pts) < 3:
             raise ScenarioError("path.points", f"needs at least 3 points, got {len(pts)}")
-        chords = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        with np.errstate(over="ignore", invalid="ignore"):
+            chords = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        if not np.isfinite(np.cumsum(chords)).all():
+            raise ScenarioError("path.points", "coordinates too large: the path length overflows")
         if (chords == 0.0).any():
             i = int(np.argmin(chords))
             raise ScenarioError("path.points", f"points {i} and {i + 1} coincide")
@@ -173,15 +177,6 @@ PATH_TYPES: dict[str, type[Path]] = {
 def _require_positive(key: str, value: float) -> None:
     if not value > 0:
         raise ScenarioError(f"path.{key}", f"must be > 0, got {value}")
-
-
-def _number(name: str, value: Any) -> float:
-    # bool is a Real in Python, but `radius = true` is a typo, not a number.
-    if isinstance(value, bool) or not isinstance(value, Real):
-        raise ScenarioError(name, f"must be a number, got {type(value).__name__}")
-    if not math.isfinite(value):
-        raise ScenarioError(name, f"must be finite, got {value}")
-    return float(value)
 
 
 def _point(name: str, value: Any) -> Point:

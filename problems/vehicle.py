@@ -6,11 +6,12 @@ Erratum (NOTES.md, item 1): the third line of (2) prints the denominators as
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass, fields, replace
 
 import casadi as ca
 
 from problems.errors import ScenarioError
+from problems.validate import choice, number
 
 
 @dataclass(frozen=True)
@@ -33,9 +34,6 @@ class Vehicle:
     D_v: float = 503.8  # quadratic sway damping [kg/m]
     D_r: float = 76.9  # quadratic yaw damping [kg·m²]
 
-    def as_dict(self) -> dict[str, float]:
-        return asdict(self)
-
 
 VEHICLE_PRESETS: dict[str, Vehicle] = {"falcon": Vehicle()}
 VEHICLE_KEYS = tuple(f.name for f in fields(Vehicle))
@@ -44,18 +42,12 @@ VEHICLE_KEYS = tuple(f.name for f in fields(Vehicle))
 def make_vehicle(spec: dict) -> Vehicle:
     """Build a vehicle from the ``[vehicle]`` table: a ``preset`` plus overrides."""
     spec = dict(spec)
-    name = spec.pop("preset", "falcon")
-    if name not in VEHICLE_PRESETS:
-        raise ScenarioError("vehicle.preset", f"unknown preset {name!r} (known: {', '.join(VEHICLE_PRESETS)})")
+    name = choice("vehicle.preset", spec.pop("preset", "falcon"), tuple(VEHICLE_PRESETS))
     overrides = {}
     for key, value in spec.items():
         if key not in VEHICLE_KEYS:
             raise ScenarioError(f"vehicle.{key}", "unknown key")
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not float(value) == float(value):
-            raise ScenarioError(f"vehicle.{key}", "must be a finite number")
-        if float(value) <= 0 or float(value) == float("inf"):
-            raise ScenarioError(f"vehicle.{key}", "must be a positive finite number")
-        overrides[key] = float(value)
+        overrides[key] = number(f"vehicle.{key}", value, positive=True)
     return replace(VEHICLE_PRESETS[name], **overrides)
 
 

@@ -3,34 +3,42 @@
 The NLP variables are w = (z_0, u_0, z_1, u_1, …, z_N), stage by stage, so the
 KKT matrix IPOPT factorises is banded; z_0 = x̂ is a fixed variable (IPOPT removes
 it, so the returned z_0 is exact, and its bound multiplier is the multiplier of the
-initial condition). The stage parameters and the objective weights c are NLP
-parameters, the bounds δ enter as constraint bounds: one nlpsol per OCP, per
-"with or without objective bounds" and per cold/warm start, built once and reused
-across closed-loop steps.
+initial condition). The stage parameters, the objective weights c and the bounds δ
+are NLP parameters: one nlpsol per OCP, per set of bounded objectives and per
+cold/warm start, built once and reused across closed-loop steps.
 """
 
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Any, Callable
 
 import casadi as ca
 import numpy as np
 
 from problems.errors import ScenarioError
 from problems.ocp import OCP, Guess, Scalarization
+from problems.validate import choice, integer, number
 from solvers.result import SolveResult
 
-DEFAULTS: dict[str, Any] = {
-    "tol": 1e-8,  # IPOPT's overall KKT tolerance (scaled)
-    "max_iter": 200,
-    "acceptable_tol": 1e-6,
-    "acceptable_iter": 15,
-    "mu_strategy": "monotone",
-    "linear_solver": "mumps",
-    "nlp_scaling_method": "gradient-based",
-    "print_level": 0,
-    "warm_start": True,  # use the previous solution's multipliers and a small initial μ
+
+def _flag(key: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise ScenarioError(key, f"must be true or false, got {value!r}")
+    return value
+
+
+# option: (default, check); every check raises ScenarioError naming solver.<option>
+OPTIONS: dict[str, tuple[Any, Callable[[str, Any], Any]]] = {
+    "tol": (1e-8, lambda k, v: number(k, v, positive=True)),  # IPOPT's overall (scaled) KKT tolerance
+    "max_iter": (200, lambda k, v: integer(k, v, 0, 100_000)),
+    "acceptable_tol": (1e-6, lambda k, v: number(k, v, positive=True)),
+    "acceptable_iter": (15, lambda k, v: integer(k, v, 0, 100_000)),
+    "mu_strategy": ("monotone", lambda k, v: choice(k, v, ("monotone", "adaptive"))),
+    "linear_solver": ("mumps", lambda k, v: choice(k, v, ("mumps",))),  # the one CasADi's wheels ship
+    "nlp_scaling_method": ("gradient-based", lambda k, v: choice(k, v, ("gradient-based", "none"))),
+    "print_level": (0, lambda k, v: integer(k, v, 0, 12)),  # > 0 prints IPOPT's log on stdout
+    "warm_start": (True, _flag),  # the previous solution's multipliers and a small initial μ
 }
 
 
@@ -40,22 +48,22 @@ class IpoptSolver:
     name = "ipopt"
 
     def __init__(self, options: dict[str, Any] | None = None) -> None:
-        self.options = dict(DEFAULTS)
+        self.options = {key: default for key, (default, _) in OPTIONS.items()}
         for key, value in (options or {}).items():
-            if key not in DEFAULTS:
-                raise ScenarioError(f"solver.{key}", f"unknown option for ipopt (known: {', '.join(DEFAULTS)})")
-            if not isinstance(value, type(DEFAULTS[key])) and not (
-                isinstance(DEFAULTS[key], float) and isinstance(value, int) and not isinstance(value, bool)
-            ):
-                raise ScenarioError(f"solver.{key}", f"must be of type {type(DEFAULTS[key]).__name__}")
-            self.options[key] = value
+            if key not in OPTIONS:
+                raise ScenarioError(f"solver.{key}", f"unknown option for ipopt (known: {', '.join(OPTIONS)})")
+            self.options[key] = OPTIONS[key][1](f"solver.{key}", value)
         self._cache: dict[tuple, tuple] = {}
 
     # -- construction ---------------------------------------------------------------
-    def _nlp(self, ocp: OCP, n_bounds: int, warm: bool):
-        key = (id(ocp), n_bounds, warm)
-        if key in self._cache:
-            return self._cache[key][1:]
+    def _nlp(self, ocp: OCP, bounded: tuple[int, ...], warm: bool) -> tuple:
+        key = (id(ocp), bounded, warm)
+        if key not in self._cache:
+            # The OCP is kept in the entry so that its id is not reused while cached.
+            self._cache[key] = (ocp, *self._build(ocp, bounded, warm))
+        return self._cache[key][1:]
+
+    def _build(self, ocp: OCP, bounded: tuple[int, ...], warm: bool) -> tuple:
         N, nx, nu = ocp.N, ocp.nx, ocp.nu
         Z = ca.SX.sym("Z", nx, N + 1)
         U = ca.SX.sym("U", nu, N)
@@ -63,18 +71,13 @@ class IpoptSolver:
         c = ca.SX.sym("c", len(ocp.objectives))
         J = ocp.objective_expressions(Z, U, P)
         f = sum(c[i] * J[i] for i in range(len(J)))
-        g = []
-        for k in range(N):
-            g.append(Z[:, k + 1] - ocp.dynamics(Z[:, k], U[:, k]))
+        g = [Z[:, k + 1] - ocp.dynamics(Z[:, k], U[:, k]) for k in range(N)]
+        g += [J[j] for j in bounded]  # J_j ≤ δ_j, δ_j as the row's upper bound
         w = ca.vertcat(*[ca.vertcat(Z[:, k], U[:, k]) for k in range(N)], Z[:, N])
-        p = ca.vertcat(ca.vec(P), c)
-        # With bounds, every J_i is a constraint row J_i ≤ ub_i; rows of unbounded objectives get
-        # ub_i = inf, which IPOPT drops, so one nlpsol serves any choice of bounded objective.
-        n_obj = len(J)
-        gJ = [ca.vertcat(*J)] if n_bounds else []
         opts = {
             "expand": True,
             "print_time": False,
+            "show_eval_warnings": False,  # a NaN evaluation ends as a failure status, reported once
             "ipopt.sb": "yes",
             "ipopt.print_level": self.options["print_level"],
             "ipopt.tol": self.options["tol"],
@@ -97,63 +100,55 @@ class IpoptSolver:
                 "ipopt.warm_start_slack_bound_push": 1e-6,
                 "ipopt.mu_init": 1e-4,
             })
-        solver = ca.nlpsol("ipopt", "ipopt", {"x": w, "p": p, "f": f, "g": ca.vertcat(*g, *gJ)}, opts)
-        lbw, ubw = self._variable_bounds(ocp)
-        entry = (ocp, solver, lbw, ubw, n_obj if n_bounds else 0)
-        self._cache[key] = entry
-        return entry[1:]
-
-    @staticmethod
-    def _variable_bounds(ocp: OCP) -> tuple[np.ndarray, np.ndarray]:
+        solver = ca.nlpsol("ipopt", "ipopt", {"x": w, "p": ca.vertcat(ca.vec(P), c), "f": f, "g": ca.vertcat(*g)}, opts)
         lb, ub = [], []
-        for k in range(ocp.N + 1):
-            # z_0 = x̂ enters as a fixed variable (set per solve; IPOPT removes it, so z_0 is exact).
-            lb.append(ocp.lbx)
+        for k in range(N + 1):
+            lb.append(ocp.lbx)  # the z_0 block is overwritten with x̂ at every solve
             ub.append(ocp.ubx)
-            if k < ocp.N:
+            if k < N:
                 lb.append(ocp.lbu)
                 ub.append(ocp.ubu)
-        return np.concatenate(lb), np.concatenate(ub)
+        return solver, np.concatenate(lb), np.concatenate(ub)
 
     # -- solve ----------------------------------------------------------------------
     def solve(self, ocp: OCP, x0: np.ndarray, P: np.ndarray, scal: Scalarization, guess: Guess) -> SolveResult:
         """Solve min Σ c_i J_i s.t. the OCP constraints and J_j ≤ δ_j, from ``guess``."""
         N, nx, nu = ocp.N, ocp.nx, ocp.nu
         warm = self.options["warm_start"] and guess.lam_dyn is not None
-        n_bounds = 1 if scal.bounds else 0
-        solver, lbw, ubw, n_rows = self._nlp(ocp, n_bounds, warm)
-        ubJ = np.full(n_rows, np.inf)
-        for j, delta in scal.bounds:
-            ubJ[j] = delta
-        lbg = np.concatenate([np.zeros(N * nx), np.full(n_rows, -np.inf)])
-        ubg = np.concatenate([np.zeros(N * nx), ubJ])
-        p = np.concatenate([P.ravel(), np.asarray(scal.weights, float)])
+        bounded = tuple(j for j, _ in scal.bounds)
+        start = time.perf_counter()
+        try:
+            solver, lbw, ubw = self._nlp(ocp, bounded, warm)
+        except RuntimeError as exc:  # IPOPT refused an option
+            return _failure(self.name, ocp, guess, _first_line(exc), time.perf_counter() - start)
         lbw, ubw = lbw.copy(), ubw.copy()
         lbw[:nx] = ubw[:nx] = x0
         Z0 = np.array(guess.Z, dtype=float)
         Z0[0] = x0
-        args = {"x0": _pack(Z0, guess.U), "p": p, "lbx": lbw, "ubx": ubw, "lbg": lbg, "ubg": ubg}
+        zeros = np.zeros(N * nx)
+        args = {
+            "x0": _pack(Z0, guess.U), "p": np.concatenate([P.ravel(), np.asarray(scal.weights, float)]),
+            "lbx": lbw, "ubx": ubw,
+            "lbg": np.concatenate([zeros, np.full(len(bounded), -np.inf)]),
+            "ubg": np.concatenate([zeros, [d for _, d in scal.bounds]]),
+        }
         if warm:
             lam_z = np.array(guess.lam_z, dtype=float)
             lam_z[0] = guess.lam_dyn[0]
+            nu0 = guess.nu if guess.nu is not None and len(guess.nu) == len(bounded) else np.zeros(len(bounded))
             args["lam_x0"] = _pack(lam_z, guess.lam_u)
-            lam_J = np.zeros(n_rows)
-            if guess.nu is not None and n_rows:
-                for (j, _), nu_j in zip(scal.bounds, guess.nu):
-                    lam_J[j] = nu_j
-            args["lam_g0"] = np.concatenate([guess.lam_dyn[1:].ravel(), lam_J])
+            args["lam_g0"] = np.concatenate([guess.lam_dyn[1:].ravel(), nu0])
         start = time.perf_counter()
         try:
             sol = solver(**args)
-        except RuntimeError as exc:  # NaN in the data or a failure inside the evaluation
-            return _failure(self.name, ocp, guess, f"error: {exc}".splitlines()[0], time.perf_counter() - start)
+        except RuntimeError as exc:  # a failure inside an evaluation
+            return _failure(self.name, ocp, guess, _first_line(exc), time.perf_counter() - start)
         elapsed = time.perf_counter() - start
         stats = solver.stats()
         w = np.asarray(sol["x"]).ravel()
         Z, U = _unpack(w, N, nx, nu)
         lam_z, lam_u = _unpack(np.asarray(sol["lam_x"]).ravel(), N, nx, nu)
         lam_g = np.asarray(sol["lam_g"]).ravel()
-        nu_mult = np.array([lam_g[N * nx + j] for j, _ in scal.bounds])
         lam_dyn = np.vstack([lam_z[:1], lam_g[: N * nx].reshape(N, nx)])
         lam_z[0] = 0.0
         J = ocp.evaluate(Z, U, P)
@@ -163,8 +158,12 @@ class IpoptSolver:
             success=bool(stats["success"]) and bool(np.all(np.isfinite(w))),
             Z=Z, U=U, J=J, objective=float(np.dot(scal.weights, J)),
             iterations=int(stats.get("iter_count", 0)), solve_time_s=elapsed,
-            lam_dyn=lam_dyn, lam_u=lam_u, lam_z=lam_z, nu=nu_mult,
+            lam_dyn=lam_dyn, lam_u=lam_u, lam_z=lam_z, nu=lam_g[N * nx :].copy(),
         )
+
+
+def _first_line(exc: Exception) -> str:
+    return f"error: {exc}".splitlines()[0]
 
 
 def _pack(Z: np.ndarray, U: np.ndarray) -> np.ndarray:

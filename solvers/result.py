@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -26,7 +26,6 @@ class SolveResult:
     lam_u: np.ndarray  # (N, nu) input-bound multipliers, > 0 at the upper bound, < 0 at the lower
     lam_z: np.ndarray  # (N+1, nx) state-bound multipliers
     nu: np.ndarray  # multipliers of the objective bounds J_j ≤ δ_j, ≥ 0, in L = f + ν (J_j − δ_j)
-    extra: dict = field(default_factory=dict)
 
     def as_guess(self) -> Guess:
         return Guess(self.Z, self.U, self.lam_dyn, self.lam_u, self.lam_z, self.nu)

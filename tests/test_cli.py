@@ -44,6 +44,11 @@ BAD = [
     (BASE.replace("horizon = 10", 'formulation = "pareto"'), "error: mpc.formulation:"),
     (BASE.replace("horizon = 10", "Q1 = [1, 2]"), "error: mpc.Q1:"),
     (BASE + "[solver]\nfoo = 1\n", "error: solver.foo:"),
+    (BASE + "[solver]\ntol = -1.0\n", "error: solver.tol:"),
+    (BASE + "[solver]\ntol = nan\n", "error: solver.tol:"),
+    (BASE + "[solver]\nmax_iter = -5\n", "error: solver.max_iter:"),
+    (BASE + '[solver]\nlinear_solver = "ma27"\n', "error: solver.linear_solver:"),
+    (BASE + '[solver]\nwarm_start = "yes"\n', "error: solver.warm_start:"),
     (BASE.replace('type = "sinusoid"', 'type = "circle"'), "error: path.radius:"),
     ("[path\ntype = 1", "error: scenario: invalid TOML"),
 ]
@@ -66,11 +71,13 @@ def test_bad_scenarios_give_one_line_and_exit_2(tmp_path, capsys, text, expected
     (["reproduce", "--out", "x", "--solver", "snopt"], "error: --solver: unknown solver 'snopt'"),
     (["frobnicate"], "error: argument command: invalid choice"),
     (["simulate", "{base}"], "error: the following arguments are required: --out"),
+    (["simulate", "{base}", "--out", "{base}"], "error: --out: "),
+    (["reproduce", "--out", "{tmp}/r", "--duration", "-1"], "error: --duration: must be > 0"),
 ])
 def test_bad_command_lines(tmp_path, capsys, argv, expected):
     base = _write(tmp_path, BASE)
     try:
-        rc = main([a.replace("{base}", base) for a in argv])
+        rc = main([a.replace("{base}", base).replace("{tmp}", str(tmp_path)) for a in argv])
     except SystemExit as exc:  # argparse's own errors
         rc = exc.code
     assert rc == 2
@@ -83,7 +90,7 @@ def test_subprocess_prints_no_traceback(tmp_path):
     bad = _write(tmp_path, BASE.replace("horizon = 10", "horizon = -1"))
     proc = subprocess.run([sys.executable, "-m", "bench.cli", "solve", bad], capture_output=True, text=True)
     assert proc.returncode == 2
-    assert proc.stderr == "error: mpc.horizon: must be an integer >= 1, got -1\n"
+    assert proc.stderr == "error: mpc.horizon: must be an integer in [1, 10000], got -1\n"
     assert "Traceback" not in proc.stderr + proc.stdout
 
 
@@ -125,8 +132,8 @@ def test_simulate_writes_the_documented_files(tmp_path, capsys):
     assert main(["simulate", path, "--out", str(out_dir)]) == 0
     rows = list(csv.DictReader(open(out_dir / "trajectory.csv")))
     assert len(rows) == 11  # t_0 … t_10
-    assert list(rows[0])[:21] == ["t", "x", "y", "psi", "u", "v", "r", "s", "Fu", "Fv", "Fr", "vs", "alpha", "nu",
-                                  "J1", "J2", "J1_star", "delta", "solve_time_s", "iterations", "status"]
+    assert list(rows[0])[:19] == ["t", "x", "y", "psi", "u", "v", "r", "s", "Fu", "Fv", "Fr", "vs", "alpha", "nu",
+                                  "J1", "J2", "solve_time_s", "status", "success"]
     assert rows[-1]["Fu"] == "" and rows[-1]["alpha"] == ""
     assert float(rows[-1]["t"]) == pytest.approx(1.0)
     assert all(r["success"] == "True" for r in rows[:-1])

@@ -1,14 +1,15 @@
 """Closed loops on every path type and both presets, the speed-reference modes, the claims' metrics, reproduce."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from bench.claims import convergence_time, increases, integrated_path_error
+from bench.claims import increases
+from bench.metrics import convergence_time, integrated_path_error
 from bench.cli import main
 from bench.closed_loop import ClosedLoopLog, run_closed_loop
-from bench.controller import MOMPCController
 from problems.mompc import build_problem
 from problems.scenario import parse_scenario
 from solvers.ipopt import IpoptSolver
@@ -50,17 +51,35 @@ def test_second_order_path_dynamics_closed_loop():
     assert pb.path_error(np.array([log.rows[-1][k] for k in ("x", "y", "psi", "u", "v", "r", "s", "sdot")])) < 0.05
 
 
-def test_clock_speed_reference_runs_on_its_own():
+class _RecordingSolver:
+    """Records the speed reference each solve is given, then fails (the loop must go on)."""
+
+    name = "recording"
+
+    def __init__(self):
+        self.s_r0 = []
+
+    def solve(self, ocp, x0, P, scal, guess):
+        self.s_r0.append(P[0, 0])
+        raise RuntimeError("recording only")
+
+
+@pytest.mark.parametrize("mode", ["restart", "clock"])
+def test_speed_reference_modes(mode):
     path, state = PATHS["sinusoid"]
-    pb = build_problem(_scenario(path, state, speed_reference="clock"))
-    controller = MOMPCController(pb, IpoptSolver())
-    log = run_closed_loop(pb, controller.solver, steps=5)
-    s_clock = 0.0
+    # v_s ≤ 0.5 < ṡ_r: the fallback input moves s slower than the clock runs.
+    scenario = _scenario(path, state, speed_reference=mode)
+    pb = build_problem(scenario.with_(conventions=replace(scenario.conventions, vs_max=0.5)))
+    solver = _RecordingSolver()
+    log = run_closed_loop(pb, solver, steps=6)
+    assert all(r["status"] == "error: RuntimeError: recording only" for r in log.rows[:-1])
+    s = log.column("s")[:-1]
+    clock = [0.0]
     for _ in range(5):
-        s_clock = pb.advance_clock(s_clock)
-    # After 5 steps the clock has advanced by about 5 dt ṡ_r, whatever the vehicle did.
-    assert s_clock == pytest.approx(5 * 0.1 / np.sqrt(2), rel=0.01)
-    assert log.rows[-1]["s"] != pytest.approx(s_clock, abs=1e-6)
+        clock.append(pb.advance_clock(clock[-1]))
+    expected = s if mode == "restart" else np.array(clock)
+    np.testing.assert_allclose(solver.s_r0, expected, rtol=1e-12, atol=1e-12)
+    assert not np.allclose(s, clock)
 
 
 def _fake_log(errors):
@@ -72,8 +91,8 @@ def _fake_log(errors):
 
 def test_convergence_metrics_on_known_errors():
     log = _fake_log([0.5, 0.2, 0.04, 0.06, 0.01, 0.0])
-    assert convergence_time(log) == pytest.approx(0.4)
-    assert convergence_time(_fake_log([0.5, 0.1, 0.06])) is None
+    assert convergence_time(log, 0.05) == pytest.approx(0.4)
+    assert convergence_time(_fake_log([0.5, 0.1, 0.06]), 0.05) is None
     assert integrated_path_error(log) == pytest.approx(0.1 * (0.35 + 0.12 + 0.05 + 0.035 + 0.005))
     assert increases(np.array([5.0, 4.0, 4.5, 1.0, 1.0])) == (1, pytest.approx(0.125))
     assert increases(np.array([3.0, 2.0, 1.0])) == (0, 0.0)

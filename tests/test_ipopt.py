@@ -45,6 +45,10 @@ def test_solutions_satisfy_kkt_computed_from_the_problem(name):
     assert r2.success
     report = kkt_report(pb.ocp, z0, P, lo, r2.U, r2.nu)
     assert report.worst <= 1e-6, report
+    # ν estimated from the problem alone agrees with IPOPT's.
+    estimate = kkt_report(pb.ocp, z0, P, lo, r2.U)
+    assert estimate.worst <= 1e-6
+    np.testing.assert_allclose(estimate.nu, r2.nu, rtol=1e-5, atol=1e-9)
 
 
 def _second_order(name):

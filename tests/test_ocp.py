@@ -56,9 +56,9 @@ def test_authors_convention_objectives_match_the_contract():
     for k in range(1, N + 1):  # stage costs on ξ_1 … ξ_N, paired with ω_{k−1}
         J1 += _sq(Z[k, :7] - ref(Z[k, 6], U[k - 1, 3]), W.Q1)
         J2 += _sq(Z[k, :7] - ref(P[k, 0], P[k, 1]), W.Q2)
-    for k in range(N):  # input penalty on ω − ω_ref
-        J1 += np.dot(W.R1, (U[k] - np.r_[ff(Z[k, 6], U[k, 3]), U[k, 3]]) ** 2)
-        J2 += np.dot(W.R2, (U[k] - np.r_[ff(P[k, 0], P[k, 1]), P[k, 1]]) ** 2)
+    for k in range(1, N + 1):  # input penalty on ω_{k−1} − ω_ref, the reference taken at ξ_k (s_k, s_r,k)
+        J1 += np.dot(W.R1, (U[k - 1] - np.r_[ff(Z[k, 6], U[k - 1, 3]), U[k - 1, 3]]) ** 2)
+        J2 += np.dot(W.R2, (U[k - 1] - np.r_[ff(P[k, 0], P[k, 1]), P[k, 1]]) ** 2)
     J1 += _sq(Z[N, :7] - ref(Z[N, 6], U[N - 1, 3]), W.P1)
     J2 += _sq(Z[N, :7] - ref(P[N, 0], P[N, 1]), W.P2)
     np.testing.assert_allclose(pb.ocp.evaluate(Z, U, P), [J1, J2], rtol=1e-12)

@@ -41,14 +41,24 @@ def test_explicit_weights_replace_the_preset():
 
 
 def test_lo_delta():
-    assert _with().lo_delta(200.0) == pytest.approx(200.0 * (1 + DEFAULT_EPSILON_REL))
-    assert _with(mpc={"epsilon": 5.0}).lo_delta(200.0) == 205.0
-    assert _with(mpc={"epsilon_rel": 0.5}).lo_delta(200.0) == 300.0
+    lo = {"formulation": "lo"}
+    assert _with(mpc=lo).lo_delta(200.0) == pytest.approx(200.0 * (1 + DEFAULT_EPSILON_REL))
+    assert _with(mpc={**lo, "epsilon": 5.0}).lo_delta(200.0) == 205.0
+    assert _with(mpc={**lo, "epsilon_rel": 0.5}).lo_delta(200.0) == 300.0
 
 
 @pytest.mark.parametrize("sections,field", [
-    ({"mpc": {"epsilon": 1.0, "epsilon_rel": 0.1}}, "mpc.epsilon"),
-    ({"mpc": {"epsilon": -1.0}}, "mpc.epsilon"),
+    ({"mpc": {"formulation": "lo", "epsilon": 1.0, "epsilon_rel": 0.1}}, "mpc.epsilon"),
+    ({"mpc": {"formulation": "lo", "epsilon": -1.0}}, "mpc.epsilon"),
+    ({"mpc": {"epsilon": 1.0}}, "mpc.epsilon"),
+    ({"mpc": {"formulation": "lo", "alpha": 0.5}}, "mpc.alpha"),
+    ({"mpc": {"formulation": "lo", "beta": 2.0}}, "mpc.beta"),
+    ({"mpc": {"horizon": 10**17}}, "mpc.horizon"),
+    ({"vehicle": {"preset": [1]}}, "vehicle.preset"),
+    ({"path": {"type": "waypoints", "points": [[0, 0], [1e308, 0], [-1e308, 1]]}}, "path.points"),
+    ({"initial": {"sdot": 0.5}}, "initial.sdot"),
+    ({"bounds": {"sddot_max": 3.0}}, "bounds.sddot_max"),
+    ({"mpc": {"path_dynamics": "second-order"}, "initial": {"sdot": 5.0}}, "initial.sdot"),
     ({"mpc": {"alpha": 1.5}}, "mpc.alpha"),
     ({"mpc": {"beta": 0}}, "mpc.beta"),
     ({"mpc": {"K": [1, 1]}}, "mpc.K"),
