@@ -16,7 +16,8 @@ BETA_LABELS = ("beta0.1", "beta1", "beta10")
 
 
 def _markdown_table(df: pd.DataFrame) -> str:
-    cells = df.map(lambda v: "" if pd.isna(v) else str(v))
+    # A "|" inside a cell (|ū − u_r|) would end the cell: escape it.
+    cells = df.map(lambda v: "" if pd.isna(v) else str(v).replace("|", "\\|"))
     lines = ["| " + " | ".join(cells.columns) + " |", "|" + "---|" * len(cells.columns)]
     lines += ["| " + " | ".join(row) + " |" for row in cells.itertuples(index=False)]
     return "\n".join(lines)
@@ -45,6 +46,43 @@ def _figures(out: Path) -> list[tuple[str, str]]:
     plot_solve_times(runs, fig_dir / "solve_times.png", "Solve time per closed-loop step")
     made.append(("Solve time per closed-loop step", "figures/solve_times.png"))
     return made
+
+
+def _findings(experiments: pd.DataFrame) -> list[str]:
+    """Plain statements of what the experiments show, with their numbers."""
+    e = experiments.set_index("run")
+
+    def surge(run: str) -> str:
+        return f"{float(e.loc[run, 'mean_surge_last_5s']):.3f} m/s"
+
+    def incs(run: str) -> str:
+        return str(e.loc[run, "J1_star_increases"])
+
+    lines = []
+    if {"ws-paper-beta1", "ws-paper-beta1-feedforward"} <= set(e.index):
+        lines.append(
+            f"- **WS surge (paper preset).** With the input penalty ‖ω‖²_R as printed, the surge settles at "
+            f"{surge('ws-paper-beta1')} instead of u_r = 1 m/s: holding 1 m/s takes F_u = X_u + D_u = 268 N of "
+            f"thrust (Falcon preset), which ‖ω‖²_R charges against J2's speed term. Penalising ω − ω_ref instead (the authors' code, one switch, "
+            f"`input_reference = \"feedforward\"`) gives {surge('ws-paper-beta1-feedforward')}.")
+    if {"lo-paper", "lo-paper-eps100"} <= set(e.index):
+        lines.append(
+            f"- **LO surge (paper preset).** Stage 1 minimises J1 alone, and with ‖ω‖²_R in J1 the cheapest way "
+            f"to stay on the path is to slow down; a relative ε vanishes with J1*, so stage 2 cannot buy the speed "
+            f"back: surge {surge('lo-paper')} at ε = 0.01 J1*, {surge('lo-paper-epsrel1')} at ε = J1*. An absolute "
+            f"ε = 100 gives {surge('lo-paper-eps100')}, at the price of {incs('lo-paper-eps100')} increases of J1*.")
+    authors_lo = [r for r in e.index if r.startswith("lo-authors")]
+    if authors_lo:
+        fewest = min(authors_lo, key=lambda r: int(e.loc[r, "J1_star_increases"]))
+        monotone = (f"Only ε = {e.loc[fewest, 'epsilon']} keeps J1* monotone." if incs(fewest) == "0"
+                    else f"None of these ε keeps J1* monotone (fewest increases: {incs(fewest)}).")
+        cases = "; ".join(f"ε = {e.loc[r, 'epsilon']}: surge {surge(r)}, J1* up in {incs(r)} steps" for r in authors_lo)
+        lines.append(
+            f"- **LO (authors preset): speed against monotone J1*.** {cases}. {monotone} The plain LO problem (18) "
+            f"has no terminal ingredients, so "
+            f"Theorem 3's monotonicity is not promised for it: the error-dynamics formulation (30) with "
+            f"Theorem 3's ε rule is the one that claims it.")
+    return lines
 
 
 def write_reproduction_report(out: str | Path) -> Path:
@@ -76,7 +114,9 @@ def write_reproduction_report(out: str | Path) -> Path:
         "",
         _markdown_table(claims),
         "",
-        "## Experiments that explain the mismatches",
+        "## What explains the mismatches",
+        "",
+        *_findings(experiments),
         "",
         _markdown_table(experiments),
         "",
