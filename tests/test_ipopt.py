@@ -12,7 +12,7 @@ from bench.theorem1 import theorem1_case
 from problems.mompc import build_problem
 from problems.ocp import Guess, Scalarization
 from solvers.ipopt import IpoptSolver
-from tests.conftest import problem_for
+from tests.helpers import problem_for
 
 TIGHT = {"tol": 1e-10}
 SCENARIOS = ["paper-ws", "paper-lo", "authors-ws", "authors-lo", "circle-ws", "line-lo", "figure8-ws", "waypoints-ws"]

@@ -6,7 +6,7 @@ import pytest
 
 from problems.manifold import feedforward_forces, path_reference
 from problems.plant import Plant
-from tests.conftest import problem_for
+from tests.helpers import problem_for
 
 RNG = np.random.default_rng(1)
 

@@ -1,8 +1,8 @@
+"""Shared test helpers: the example scenarios, compiled."""
+
 from __future__ import annotations
 
 from pathlib import Path
-
-import pytest
 
 from problems.mompc import build_problem
 from problems.scenario import load_scenario
@@ -10,11 +10,7 @@ from problems.scenario import load_scenario
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 
 
-@pytest.fixture(scope="session")
-def scenario_dir() -> Path:
-    return SCENARIOS
-
-
 def problem_for(name: str, **changes):
+    """The compiled problem of ``scenarios/<name>.toml``, with Scenario fields changed."""
     scenario = load_scenario(SCENARIOS / f"{name}.toml")
     return build_problem(scenario.with_(**changes) if changes else scenario)
