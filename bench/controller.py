@@ -67,12 +67,8 @@ class MOMPCController:
         try:
             return self.solver.solve(self.problem.ocp, z0, P, scal, guess)
         except Exception as exc:  # noqa: BLE001 - a backend's bug must not end a closed loop
-            ocp = self.problem.ocp
             status = f"error: {type(exc).__name__}: {exc}".splitlines()[0]
-            return SolveResult(self.solver.name, status, False, guess.Z, guess.U,
-                               np.full(len(ocp.objectives), np.nan), float("nan"), 0, 0.0,
-                               np.zeros((ocp.N + 1, ocp.nx)), np.zeros((ocp.N, ocp.nu)),
-                               np.zeros((ocp.N + 1, ocp.nx)), np.array([]))
+            return SolveResult.failure(self.solver.name, self.problem.ocp, guess, status)
 
     def decide(self, xi: np.ndarray, vs_prev: float, s_r0: float) -> Decision:
         """Solve the MOMPC problem at state ξ; s_r0 starts the speed reference."""

@@ -138,17 +138,18 @@ def build_problem(scenario: Scenario) -> MOMPCProblem:
     """Compile a scenario into its OCP (one call per scenario; reuse the result)."""
     conv = scenario.conventions
     N, dt, path, W = scenario.horizon, scenario.dt, scenario.path, scenario.weights
+    second = second_order(scenario)
     ode = augmented_ode(scenario)
     s_sym = ca.SX.sym("s")
     sdot_r = ca.Function("sdot_r", [s_sym], [speed_rate(path, s_sym, scenario.u_ref)])
     n_xi = state_size(scenario)
-    nx = n_xi if second_order(scenario) else n_xi + 1
+    nx = n_xi if second else n_xi + 1
     z = ca.SX.sym("z", nx)
     u = ca.SX.sym("u", NU)
     p = ca.SX.sym("p", 2)
     xi = z[:n_xi]
     xi_next = INTEGRATORS[conv.integrator](ode, xi, u, dt)
-    if second_order(scenario):
+    if second:
         z_next = xi_next
         # The path speed of every reference is the state ṡ; the path input is s̈.
         sdot_stage = sdot_terminal = xi[7]
@@ -168,7 +169,6 @@ def build_problem(scenario: Scenario) -> MOMPCProblem:
         return u - ca.vertcat(tau_ref, path_input)
 
     s = xi[6]
-    second = second_order(scenario)
     # Where ω_k's feed-forward reference is taken: at the state it starts from (0..N-1), or, when
     # ω_k is paired with the state ξ_k+1 it produced (1..N), there: s_k+1 from the dynamics and
     # s_r,k+1 = s_r,k + dt ṡ_r,k from the speed-reference recursion, both exact and stage-local.

@@ -120,7 +120,7 @@ class IpoptSolver:
         try:
             solver, lbw, ubw = self._nlp(ocp, bounded, warm)
         except RuntimeError as exc:  # IPOPT refused an option
-            return _failure(self.name, ocp, guess, _first_line(exc), time.perf_counter() - start)
+            return SolveResult.failure(self.name, ocp, guess, _first_line(exc), time.perf_counter() - start)
         lbw, ubw = lbw.copy(), ubw.copy()
         lbw[:nx] = ubw[:nx] = x0
         Z0 = np.array(guess.Z, dtype=float)
@@ -142,7 +142,7 @@ class IpoptSolver:
         try:
             sol = solver(**args)
         except RuntimeError as exc:  # a failure inside an evaluation
-            return _failure(self.name, ocp, guess, _first_line(exc), time.perf_counter() - start)
+            return SolveResult.failure(self.name, ocp, guess, _first_line(exc), time.perf_counter() - start)
         elapsed = time.perf_counter() - start
         stats = solver.stats()
         w = np.asarray(sol["x"]).ravel()
@@ -179,12 +179,3 @@ def _unpack(w: np.ndarray, N: int, nx: int, nu: int) -> tuple[np.ndarray, np.nda
     Z = np.array([w[k * stride : k * stride + nx] for k in range(N + 1)])
     U = np.array([w[k * stride + nx : (k + 1) * stride] for k in range(N)])
     return Z, U
-
-
-def _failure(name: str, ocp: OCP, guess: Guess, status: str, elapsed: float) -> SolveResult:
-    N, nx, nu = ocp.N, ocp.nx, ocp.nu
-    return SolveResult(
-        solver=name, status=status, success=False, Z=guess.Z, U=guess.U,
-        J=np.full(len(ocp.objectives), np.nan), objective=float("nan"), iterations=0, solve_time_s=elapsed,
-        lam_dyn=np.zeros((N + 1, nx)), lam_u=np.zeros((N, nu)), lam_z=np.zeros((N + 1, nx)), nu=np.array([]),
-    )

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from problems.ocp import Guess
+from problems.ocp import OCP, Guess
 
 
 @dataclass
@@ -26,6 +26,13 @@ class SolveResult:
     lam_u: np.ndarray  # (N, nu) input-bound multipliers, > 0 at the upper bound, < 0 at the lower
     lam_z: np.ndarray  # (N+1, nx) state-bound multipliers
     nu: np.ndarray  # multipliers of the objective bounds J_j ≤ δ_j, ≥ 0, in L = f + ν (J_j − δ_j)
+
+    @classmethod
+    def failure(cls, solver: str, ocp: OCP, guess: Guess, status: str, solve_time_s: float = 0.0) -> "SolveResult":
+        """A solve that produced no iterate: the guess returned, objectives NaN, multipliers zero."""
+        N, nx, nu = ocp.N, ocp.nx, ocp.nu
+        return cls(solver, status, False, guess.Z, guess.U, np.full(len(ocp.objectives), np.nan), float("nan"),
+                   0, solve_time_s, np.zeros((N + 1, nx)), np.zeros((N, nu)), np.zeros((N + 1, nx)), np.array([]))
 
     def as_guess(self) -> Guess:
         return Guess(self.Z, self.U, self.lam_dyn, self.lam_u, self.lam_z, self.nu)
