@@ -117,7 +117,8 @@ def write_run(log: ClosedLoopLog, out_dir: str | FsPath, label: str | None = Non
                      for k in ("integrator", "input_reference", "stage_range", "speed_reference", "path_dynamics")},
         "beta": sc.beta if sc.formulation == "ws" and sc.alpha is None else None,
         "alpha": sc.alpha, "u_ref": sc.u_ref, "force_max": list(sc.force_max),
-        "vs_min": sc.conventions.vs_min, "vs_max": sc.conventions.vs_max,
+        # Bounds of the `vs` column, the path input (v_s, or s̈ under (39)).
+        "vs_min": float(log.problem.ocp.lbu[3]), "vs_max": float(log.problem.ocp.ubu[3]),
         "horizon": sc.horizon, "dt": sc.dt, "weights": sc.weights_name,
         "path": {"type": sc.path.kind, **sc.path.params},
     }
