@@ -63,15 +63,17 @@ def cmd_solve(args: argparse.Namespace) -> int:
     return 0 if d.success else 1
 
 
-def _output_dir(value: str) -> Path:
-    """Create the output directory up front, so that a bad --out fails before any work."""
+def _output_dir(value: str, probe: str) -> Path:
+    """Create the output directory and try its first file up front: a bad --out fails before any work."""
     out = Path(value)
     try:
         out.mkdir(parents=True, exist_ok=True)
+        with open(out / probe, "a"):
+            pass
     except FileExistsError:
         raise ScenarioError("--out", f"{value} exists and is not a directory") from None
     except OSError as exc:
-        raise ScenarioError("--out", f"cannot create {value}: {exc.strerror}") from None
+        raise ScenarioError("--out", f"cannot write {exc.filename or value}: {exc.strerror}") from None
     return out
 
 
@@ -79,7 +81,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from bench.closed_loop import run_closed_loop, stderr_progress, write_run
 
     scenario, problem, controller = _setup(args)
-    out = _output_dir(args.out)
+    out = _output_dir(args.out, "trajectory.csv")
     print(f"simulating {scenario.name}: {scenario.formulation}, {scenario.conventions_name} conventions, "
           f"{scenario.steps} steps with {args.solver}", file=sys.stderr)
     log = run_closed_loop(problem, controller.solver, progress=stderr_progress(scenario.name))
@@ -89,13 +91,16 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from bench.reproduce import reproduce
+    from bench.reproduce import PAPER_DT, reproduce
+    from problems.scenario import MAX_STEPS
+    from problems.validate import number
     from solvers import make_solver
 
     make_solver(args.solver)  # an unknown name fails before any work
-    if not args.duration > 0:
-        raise ScenarioError("--duration", f"must be > 0, got {args.duration:g}")
-    reproduce(_output_dir(args.out), solver_name=args.solver, duration=args.duration)
+    duration = number("--duration", args.duration, positive=True)
+    if duration / PAPER_DT > MAX_STEPS:
+        raise ScenarioError("--duration", f"gives {duration / PAPER_DT:.3g} steps; at most {MAX_STEPS}")
+    reproduce(_output_dir(args.out, "claims.csv"), solver_name=args.solver, duration=duration)
     return 0
 
 
@@ -126,6 +131,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return args.fn(args)
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # an output file that could not be written after all
+        print(f"error: --out: cannot write {exc.filename}: {exc.strerror}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)

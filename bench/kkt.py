@@ -32,7 +32,7 @@ class KKTReport:
     stationarity: float  # ‖U − Π(U − ∇L)‖∞ / max(1, ‖∇f‖∞)
     bound_violation: float  # max violation of the input bounds
     constraint_violation: float  # max_j max(0, J_j − δ_j) / max(1, |δ_j|)
-    complementarity: float  # max_j |ν_j (J_j − δ_j)| / max(1, |δ_j|)
+    complementarity: float  # max |ν_j (J_j − δ_j)|, |μ_i gap_i| over max(1, |f|)
     dual_feasibility: float  # max(0, −min ν_j)
     gradient_norm: float  # ‖∇f‖∞
     state_violation: float  # max violation of the state bounds
@@ -66,6 +66,9 @@ def objective_gradients(ocp: OCP, x0: np.ndarray, P: np.ndarray, U: np.ndarray) 
     return tuple(np.asarray(v) for v in fun(x0, U.T, P.T))
 
 
+OBJECTIVE_ACTIVE_RTOL = 1e-9  # J_j within this of δ_j (relative) counts as active when ν is estimated
+
+
 def _near(values: np.ndarray, bounds: np.ndarray, tol: float) -> np.ndarray:
     """Which values lie within tol·max(1, |bound|) of a finite bound."""
     finite = np.isfinite(bounds)
@@ -94,16 +97,20 @@ def kkt_report(
     J_bounded = np.array([J[j] for j, _ in scal.bounds])
     # Constraints c(U) ≤ 0 whose multipliers are estimated: active objective bounds (when ν is not
     # given) and active state bounds, with gradients ∇J_j and ∓∂z/∂U.
-    rows, n_obj_rows = [], 0
+    rows, gaps, n_obj_rows = [], [], 0
     if nu is None:
-        obj_active = _near(J_bounded, deltas, active_tol) | (J_bounded > deltas)
+        # Much tighter than the pass threshold: a bound held slack must not count as active.
+        obj_active = _near(J_bounded, deltas, OBJECTIVE_ACTIVE_RTOL) | (J_bounded > deltas)
         rows += [G[j] for (j, _), on in zip(scal.bounds, obj_active) if on]
+        gaps += [J[j] - d for (j, d), on in zip(scal.bounds, obj_active) if on]
         n_obj_rows = len(rows)
     else:
         nu = np.asarray(nu, dtype=float)
         grad_L += nu @ G[[j for j, _ in scal.bounds]] if len(nu) else 0.0
-    rows += [-dZ[i] for i in np.nonzero(_near(zs, lbx, active_tol))[0]]
-    rows += [dZ[i] for i in np.nonzero(_near(zs, ubx, active_tol))[0]]
+    for sign, bound in ((-1.0, lbx), (1.0, ubx)):
+        for i in np.nonzero(_near(zs, bound, active_tol))[0]:
+            rows.append(sign * dZ[i])
+            gaps.append(zs[i] - bound[i])
     mult = np.zeros(len(rows))
     if rows:
         A = np.array(rows)
@@ -116,11 +123,14 @@ def kkt_report(
     scale = np.maximum(1.0, np.abs(deltas))
     natural = u - np.clip(u - grad_L, lb, ub)
     gnorm = float(np.max(np.abs(grad_f)))
+    # Complementarity in objective units, relative to the objective: ν_j (J_j − δ_j), μ_i gap_i.
+    f_scale = max(1.0, abs(float(np.dot(scal.weights, J))))
+    products = np.concatenate([nu * (J_bounded - deltas), mult[n_obj_rows:] * np.array(gaps[n_obj_rows:])])
     return KKTReport(
         stationarity=float(np.max(np.abs(natural))) / max(1.0, gnorm),
         bound_violation=float(max(0.0, np.max(lb - u), np.max(u - ub))),
         constraint_violation=float(np.max(np.maximum(0.0, J_bounded - deltas) / scale, initial=0.0)),
-        complementarity=float(np.max(np.abs(nu * (J_bounded - deltas)) / scale, initial=0.0)),
+        complementarity=float(np.max(np.abs(products), initial=0.0)) / f_scale,
         dual_feasibility=float(max(0.0, -np.min(nu, initial=0.0))),
         gradient_norm=gnorm,
         state_violation=float(max(0.0, np.max(lbx - zs), np.max(zs - ubx))),

@@ -30,13 +30,14 @@ BETAS = (0.1, 1.0, 10.0)
 LO_EPSILON_REL = (DEFAULT_EPSILON_REL, 0.1, 1.0)
 LO_EPSILON_ABS = 100.0  # an absolute ε: unlike a relative one it does not vanish with J1*
 PRESETS = ("paper", "authors")
+PAPER_DT = 0.1  # Δt of Section VI
 
 
 def paper_scenario(formulation: str, conventions: str, duration: float) -> Scenario:
     """Section VI: the sinusoid, x(0) = (0.5, 0, 0, 0, 0, 0), s(0) = 0, N = 10, Δt = 0.1."""
     return parse_scenario({
         "path": {"type": "sinusoid"},
-        "mpc": {"formulation": formulation, "conventions": conventions, "horizon": 10, "dt": 0.1},
+        "mpc": {"formulation": formulation, "conventions": conventions, "horizon": 10, "dt": PAPER_DT},
         "initial": {"state": [0.5, 0.0, 0.0, 0.0, 0.0, 0.0], "s": 0.0},
         "sim": {"duration": duration},
     }, name=f"{conventions}-{formulation}")

@@ -29,7 +29,8 @@ from problems.vehicle import Vehicle, make_vehicle
 # Default ε of the LO relaxation (20), relative to J1*: δ = J1* (1 + epsilon_rel).
 DEFAULT_EPSILON_REL = 0.01
 
-MAX_HORIZON = 10_000
+MAX_HORIZON = 1_000
+MAX_STEPS = 1_000_000  # closed-loop steps, round(duration / dt)
 SECTIONS = ("vehicle", "path", "mpc", "bounds", "initial", "sim", "solver")
 MPC_KEYS = (
     "horizon", "dt", "formulation", "conventions", *SWITCH_CHOICES, "weights",
@@ -155,6 +156,8 @@ def parse_scenario(data: dict, name: str = "scenario") -> Scenario:
 
     sim = _table(data, "sim", ("duration",))
     duration = number("sim.duration", sim.get("duration", 20.0), positive=True)
+    if not duration / dt <= MAX_STEPS:
+        raise ScenarioError("sim.duration", f"gives {duration / dt:.3g} steps of mpc.dt; at most {MAX_STEPS}")
     solver_options = dict(_table(data, "solver", None))
 
     return Scenario(

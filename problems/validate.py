@@ -8,8 +8,13 @@ from typing import Any
 from problems.errors import ScenarioError
 
 
+# No quantity of this problem is meaningful beyond this magnitude; larger values only
+# overflow inside the solvers.
+MAX_MAGNITUDE = 1e12
+
+
 def number(key: str, value: Any, *, positive: bool = False, nonneg: bool = False) -> float:
-    """A finite real number (a bool is a typo, not a number)."""
+    """A finite real number of magnitude ≤ MAX_MAGNITUDE (a bool is a typo, not a number)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ScenarioError(key, f"must be a number, got {value!r}")
     try:
@@ -18,6 +23,8 @@ def number(key: str, value: Any, *, positive: bool = False, nonneg: bool = False
         raise ScenarioError(key, "must be finite") from None
     if not math.isfinite(value):
         raise ScenarioError(key, f"must be finite, got {value}")
+    if abs(value) > MAX_MAGNITUDE:
+        raise ScenarioError(key, f"magnitude must be <= {MAX_MAGNITUDE:g}, got {value:g}")
     if positive and value <= 0:
         raise ScenarioError(key, f"must be > 0, got {value:g}")
     if nonneg and value < 0:

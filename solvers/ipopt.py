@@ -37,7 +37,6 @@ OPTIONS: dict[str, tuple[Any, Callable[[str, Any], Any]]] = {
     "mu_strategy": ("monotone", lambda k, v: choice(k, v, ("monotone", "adaptive"))),
     "linear_solver": ("mumps", lambda k, v: choice(k, v, ("mumps",))),  # the one CasADi's wheels ship
     "nlp_scaling_method": ("gradient-based", lambda k, v: choice(k, v, ("gradient-based", "none"))),
-    "print_level": (0, lambda k, v: integer(k, v, 0, 12)),  # > 0 prints IPOPT's log on stdout
     "warm_start": (True, _flag),  # the previous solution's multipliers and a small initial μ
 }
 
@@ -79,7 +78,7 @@ class IpoptSolver:
             "print_time": False,
             "show_eval_warnings": False,  # a NaN evaluation ends as a failure status, reported once
             "ipopt.sb": "yes",
-            "ipopt.print_level": self.options["print_level"],
+            "ipopt.print_level": 0,  # IPOPT's log would mix with the JSON on stdout
             "ipopt.tol": self.options["tol"],
             "ipopt.max_iter": self.options["max_iter"],
             "ipopt.acceptable_tol": self.options["acceptable_tol"],

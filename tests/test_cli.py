@@ -51,6 +51,11 @@ BAD = [
     (BASE + '[solver]\nwarm_start = "yes"\n', "error: solver.warm_start:"),
     (BASE.replace('type = "sinusoid"', 'type = "circle"'), "error: path.radius:"),
     ("[path\ntype = 1", "error: scenario: invalid TOML"),
+    (BASE.replace("duration = 1.0", "duration = 1e308"), "error: sim.duration:"),
+    (BASE.replace("horizon = 10", "dt = 1e-300"), "error: sim.duration:"),
+    (BASE.replace("horizon = 10", "horizon = 5000"), "error: mpc.horizon:"),
+    (BASE.replace("[0.5, 0.0,", "[1e308, 0.0,"), "error: initial.state: magnitude"),
+    (BASE.replace("horizon = 10", "Q1 = [1e300, 1, 1, 1, 1, 1, 1]"), "error: mpc.Q1: magnitude"),
 ]
 
 
@@ -73,9 +78,13 @@ def test_bad_scenarios_give_one_line_and_exit_2(tmp_path, capsys, text, expected
     (["simulate", "{base}"], "error: the following arguments are required: --out"),
     (["simulate", "{base}", "--out", "{base}"], "error: --out: "),
     (["reproduce", "--out", "{tmp}/r", "--duration", "-1"], "error: --duration: must be > 0"),
+    (["reproduce", "--out", "{tmp}/r", "--duration", "inf"], "error: --duration: must be finite"),
+    (["reproduce", "--out", "{tmp}/r", "--duration", "1e7"], "error: --duration: gives"),
+    (["simulate", "{base}", "--out", "{tmp}/blocked"], "error: --out: cannot write"),
 ])
 def test_bad_command_lines(tmp_path, capsys, argv, expected):
     base = _write(tmp_path, BASE)
+    (tmp_path / "blocked" / "trajectory.csv").mkdir(parents=True)  # the first output file cannot be written
     try:
         rc = main([a.replace("{base}", base).replace("{tmp}", str(tmp_path)) for a in argv])
     except SystemExit as exc:  # argparse's own errors
@@ -84,13 +93,14 @@ def test_bad_command_lines(tmp_path, capsys, argv, expected):
     err = capsys.readouterr().err
     assert err.startswith(expected), err
     assert err.count("\n") == 1
+    assert not (tmp_path / "r").exists() or not any((tmp_path / "r").iterdir())
 
 
 def test_subprocess_prints_no_traceback(tmp_path):
     bad = _write(tmp_path, BASE.replace("horizon = 10", "horizon = -1"))
     proc = subprocess.run([sys.executable, "-m", "bench.cli", "solve", bad], capture_output=True, text=True)
     assert proc.returncode == 2
-    assert proc.stderr == "error: mpc.horizon: must be an integer in [1, 10000], got -1\n"
+    assert proc.stderr == "error: mpc.horizon: must be an integer in [1, 1000], got -1\n"
     assert "Traceback" not in proc.stderr + proc.stdout
 
 

@@ -84,6 +84,20 @@ def test_second_order_state_bound_is_checked_by_the_kkt_residual():
     assert kkt_report(pb.ocp, z0, P, scal, r.U, active_tol=0.0).worst > 1e-4
 
 
+def test_kkt_check_rejects_a_point_that_leaves_the_objective_bound_slack():
+    """The LO optimum for a slightly smaller δ is no KKT point for δ: J1 is slack there, so ν = 0."""
+    pb = problem_for("paper-lo")
+    z0, P, cold = _start(pb)
+    solver = IpoptSolver(TIGHT)
+    r1 = solver.solve(pb.ocp, z0, P, Scalarization((1.0, 0.0)), cold)
+    delta = pb.scenario.lo_delta(r1.J[0])
+    r = solver.solve(pb.ocp, z0, P, Scalarization((0.0, 1.0), ((0, delta - 0.02),)), Guess(r1.Z, r1.U))
+    assert r.success
+    lo = Scalarization((0.0, 1.0), ((0, delta),))
+    assert kkt_report(pb.ocp, z0, P, lo, r.U).worst > 1e-6
+    assert kkt_report(pb.ocp, z0, P, lo, r.U, r.nu).worst > 1e-6
+
+
 def test_kkt_check_can_fail():
     """The residual is not trivially small: a perturbed solution fails it."""
     pb = problem_for("paper-ws")

@@ -1,5 +1,7 @@
 """The compiled OCP against the contract's formulas, computed independently here."""
 
+from dataclasses import replace
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -62,6 +64,25 @@ def test_authors_convention_objectives_match_the_contract():
     J1 += _sq(Z[N, :7] - ref(Z[N, 6], U[N - 1, 3]), W.P1)
     J2 += _sq(Z[N, :7] - ref(P[N, 0], P[N, 1]), W.P2)
     np.testing.assert_allclose(pb.ocp.evaluate(Z, U, P), [J1, J2], rtol=1e-12)
+
+
+def test_second_order_objectives_match_the_contract():
+    """(39): references at the state ṡ_k, the input s̈ penalised by R, no extra state entry."""
+    base = problem_for("paper-ws")
+    pb = problem_for("paper-ws", conventions=replace(base.scenario.conventions, path_dynamics="second-order"))
+    W, N, dt = pb.scenario.weights, pb.ocp.N, pb.scenario.dt
+    U = np.column_stack([RNG.uniform(-400, 400, (N, 3)), RNG.uniform(-1.5, 1.5, N)])
+    z0 = np.array([0.5, 0, 0, 0, 0, 0, 0.1, 0.4])
+    Z, P = pb.ocp.rollout(z0, U), pb.stage_parameters(0.1)
+    assert Z.shape == (N + 1, 8)
+    np.testing.assert_allclose(Z[1:, 6], Z[:-1, 6] + dt * Z[:-1, 7] + dt**2 / 2 * U[:, 3], atol=1e-12)  # RK4 is exact here
+    ref, _ = _reference_functions(pb)
+    J1 = sum(_sq(Z[k, :7] - ref(Z[k, 6], Z[k, 7]), W.Q1) + np.dot(W.R1, U[k] ** 2) for k in range(N))
+    J1 += _sq(Z[N, :7] - ref(Z[N, 6], Z[N, 7]), W.P1)
+    J2 = sum(_sq(Z[k, :7] - ref(P[k, 0], P[k, 1]), W.Q2) + np.dot(W.R2, U[k] ** 2) for k in range(N))
+    J2 += _sq(Z[N, :7] - ref(P[N, 0], P[N, 1]), W.P2)
+    np.testing.assert_allclose(pb.ocp.evaluate(Z, U, P), [J1, J2], rtol=1e-12)
+    assert pb.ocp.lbx[7] == 0.0 and pb.ocp.ubx[7] == 2.0 and pb.ocp.ubu[3] == pb.scenario.sddot_max
 
 
 @pytest.mark.parametrize("name", ["paper-ws", "authors-ws"])
