@@ -23,21 +23,21 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _setup(args: argparse.Namespace):
-    from bench.controller import MOMPCController
     from problems.mompc import build_problem
     from problems.scenario import load_scenario
     from solvers import make_solver
 
     scenario = load_scenario(args.scenario)
     solver = make_solver(args.solver, scenario.solver_options)
-    problem = build_problem(scenario)
-    return scenario, problem, MOMPCController(problem, solver)
+    return scenario, build_problem(scenario), solver
 
 
 def cmd_solve(args: argparse.Namespace) -> int:
-    scenario, problem, controller = _setup(args)
+    from bench.controller import MOMPCController
+
+    scenario, problem, solver = _setup(args)
     xi = problem.initial_xi()
-    d = controller.decide(xi, 0.0, xi[6])
+    d = MOMPCController(problem, solver).decide(xi, 0.0, xi[6])
     s_r, sdot_r = d.P[:, 0], d.P[:, 1]
     r = d.result  # the last stage's iterate, also when it failed
     out = {
@@ -80,11 +80,11 @@ def _output_dir(value: str, probe: str) -> Path:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from bench.closed_loop import run_closed_loop, stderr_progress, write_run
 
-    scenario, problem, controller = _setup(args)
+    scenario, problem, solver = _setup(args)
     out = _output_dir(args.out, "trajectory.csv")
     print(f"simulating {scenario.name}: {scenario.formulation}, {scenario.conventions_name} conventions, "
           f"{scenario.steps} steps with {args.solver}", file=sys.stderr)
-    log = run_closed_loop(problem, controller.solver, progress=stderr_progress(scenario.name))
+    log = run_closed_loop(problem, solver, progress=stderr_progress(scenario.name))
     summary = write_run(log, out)
     print(dumps(summary, indent=2))
     return 0

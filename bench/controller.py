@@ -90,8 +90,10 @@ class MOMPCController:
         J1_star = float(r1.J[0])
         delta = pb.scenario.lo_delta(J1_star)
         # Stage 2 starts from the stage-1 solution; multipliers from the previous stage-2 solve.
-        prev = self._plan.shifted() if self._plan is not None else None
-        guess = Guess(r1.Z, r1.U, *(() if prev is None else (prev.lam_dyn, prev.lam_u, prev.lam_z, prev.nu)))
+        guess = Guess(r1.Z, r1.U)
+        if self._plan is not None:
+            prev = self._plan.shifted()
+            guess = Guess(r1.Z, r1.U, prev.lam_dyn, prev.lam_u, prev.lam_z, prev.nu)
         r2 = self._solve(z0, P, Scalarization((0.0, 1.0), ((0, delta),)), guess)
         stages.append(_stage_record("lo2", r2))
         return self._finish(r2, P, stages, J1_star=J1_star, delta=delta)

@@ -14,8 +14,9 @@ def path_errors(log: "ClosedLoopLog") -> np.ndarray:
     """‖(x, y) − p(s)‖ at every logged time (NaN where the state is not finite)."""
     errors = []
     for r in log.rows:
-        xi = np.array([r["x"], r["y"], r["s"]])
-        errors.append(log.problem.path_error(np.array([*xi[:2], 0, 0, 0, 0, xi[2]])) if np.all(np.isfinite(xi)) else np.nan)
+        xy = np.array([r["x"], r["y"]])
+        finite = np.isfinite(r["s"]) and np.all(np.isfinite(xy))
+        errors.append(float(np.linalg.norm(xy - log.problem.path_point(r["s"]))) if finite else np.nan)
     return np.array(errors)
 
 

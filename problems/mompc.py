@@ -69,20 +69,15 @@ class MOMPCProblem:
     scenario: Scenario
     ocp: OCP
     _sdot_r: ca.Function
+    _speed_reference: ca.Function  # s0 -> (s_r, ṡ_r) over the N+1 nodes, compiled once
     _path: ca.Function
     _er: ca.Function
 
     # -- parameters -----------------------------------------------------------------
     def speed_reference(self, s0: float) -> tuple[np.ndarray, np.ndarray]:
         """(s_r, ṡ_r) at the N+1 nodes: s_r,0 = s0, s_r,k+1 = s_r,k + dt ṡ_r(s_r,k) (explicit Euler)."""
-        s_r = np.empty(self.ocp.N + 1)
-        sdot_r = np.empty(self.ocp.N + 1)
-        s_r[0] = s0
-        for k in range(self.ocp.N + 1):
-            sdot_r[k] = float(self._sdot_r(s_r[k]))
-            if k < self.ocp.N:
-                s_r[k + 1] = s_r[k] + self.scenario.dt * sdot_r[k]
-        return s_r, sdot_r
+        s_r, sdot_r = self._speed_reference(s0)
+        return np.asarray(s_r).ravel(), np.asarray(sdot_r).ravel()
 
     def stage_parameters(self, s0: float) -> np.ndarray:
         """P (N+1, 2), rows (s_r,k, ṡ_r,k)."""
@@ -225,4 +220,11 @@ def build_problem(scenario: Scenario) -> MOMPCProblem:
     xi_sym = ca.SX.sym("xi", NREF)
     eta_err = _state_error(xi_sym, path_reference(path, xi_sym[6], 0))[:3]
     er = ca.Function("Er", [xi_sym], [ca.dot(np.asarray(scenario.K) * eta_err, eta_err)])
-    return MOMPCProblem(scenario, ocp, sdot_r, path_function(path), er)
+    s_nodes = [ca.SX.sym("s0")]
+    rates = []
+    for k in range(N + 1):
+        rates.append(sdot_r(s_nodes[-1]))
+        if k < N:
+            s_nodes.append(s_nodes[-1] + dt * rates[-1])
+    speed_reference = ca.Function("speed_reference", [s_nodes[0]], [ca.vertcat(*s_nodes), ca.vertcat(*rates)])
+    return MOMPCProblem(scenario, ocp, sdot_r, speed_reference, path_function(path), er)
