@@ -63,6 +63,7 @@ def run_closed_loop(
             J1=float(J[0]), J2=float(J[1]), J1_star=d.J1_star, delta=d.delta,
             solve_time_s=d.solve_time_s, iterations=d.iterations, status=d.status, success=d.success,
         )
+        row.update({f"stat_{key}": float(v) for key, v in d.result.stats.items()})
         rows.append(row)
         if progress is not None:
             progress(k + 1, steps, row)
@@ -95,11 +96,14 @@ def write_run(log: ClosedLoopLog, out_dir: str | FsPath, label: str | None = Non
     """Write trajectory.csv, summary.json, path.csv and run.json (formats in docs/formats.md)."""
     out = FsPath(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    # A backend's own per-step numbers (SolveResult.stats) follow the fixed columns.
+    stats = sorted({k for row in log.rows for k in row if k.startswith("stat_")})
+    columns = TRAJECTORY_COLUMNS + tuple(stats)
     with open(out / "trajectory.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=TRAJECTORY_COLUMNS)
+        writer = csv.DictWriter(fh, fieldnames=columns)
         writer.writeheader()
         for row in log.rows:
-            writer.writerow({k: _cell(row.get(k)) for k in TRAJECTORY_COLUMNS})
+            writer.writerow({k: _cell(row.get(k)) for k in columns})
     summary = summarize(log)
     write_json(out / "summary.json", summary)
     s = log.column("s")

@@ -16,7 +16,7 @@ from bench.closed_loop import run_closed_loop
 from bench.controller import MOMPCController
 from problems.mompc import build_problem
 from problems.scenario import load_scenario
-from solvers import SOLVERS, make_solver
+from solvers import available_solvers, make_solver
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 
@@ -26,7 +26,7 @@ def _problem(name: str, horizon: int = 10):
     return build_problem(scenario.with_(horizon=horizon))
 
 
-@pytest.mark.parametrize("solver_name", sorted(SOLVERS))
+@pytest.mark.parametrize("solver_name", available_solvers())
 @pytest.mark.parametrize("scenario", ["paper-ws", "paper-lo"])
 def test_closed_loop(benchmark, solver_name, scenario):
     """The paper's scenario, 200 steps at N = 10: per-step solve times."""
@@ -41,7 +41,7 @@ def test_closed_loop(benchmark, solver_name, scenario):
     })
 
 
-@pytest.mark.parametrize("solver_name", sorted(SOLVERS))
+@pytest.mark.parametrize("solver_name", available_solvers())
 @pytest.mark.parametrize("horizon", [10, 20, 40, 80])
 def test_warm_ws_step(benchmark, solver_name, horizon):
     """One warm-started WS solve at t = 2 s of the paper's run: the hot path of Algorithm 1."""

@@ -1,7 +1,14 @@
-"""Solver backends: each takes a problems.ocp.OCP and returns a solvers.result.SolveResult."""
+"""Solver backends: each takes a problems.ocp.OCP and returns a solvers.result.SolveResult.
+
+A backend is a class constructed from its options dict (a scenario's ``[solver]``
+table; an unknown or malformed option raises ScenarioError naming ``solver.<key>``)
+with a ``name`` and a ``solve`` method. Modules are imported on first use, so a
+backend whose QP solver is not installed does not stop the others.
+"""
 
 from __future__ import annotations
 
+import importlib
 from typing import Any, Protocol
 
 import numpy as np
@@ -17,17 +24,38 @@ class Solver(Protocol):
     def solve(self, ocp: OCP, x0: np.ndarray, P: np.ndarray, scal: Scalarization, guess: Guess) -> SolveResult: ...
 
 
-def _ipopt(options: dict[str, Any]) -> Solver:
-    from solvers.ipopt import IpoptSolver
+# CLI name: (module, class, fixed constructor keywords)
+SOLVERS: dict[str, tuple[str, str, dict[str, Any]]] = {
+    "ipopt": ("solvers.ipopt", "IpoptSolver", {}),
+    "sqp-clarabel": ("solvers.sqp", "SQPSolver", {"qp": "clarabel"}),
+    "sqp-piqp": ("solvers.sqp", "SQPSolver", {"qp": "piqp"}),
+    "sqp-cvxpy-clarabel": ("solvers.sqp", "SQPSolver", {"qp": "cvxpy-clarabel"}),
+    "sqp-cvxpy-piqp": ("solvers.sqp", "SQPSolver", {"qp": "cvxpy-piqp"}),
+    "sqp-cvxpy-osqp": ("solvers.sqp", "SQPSolver", {"qp": "cvxpy-osqp"}),
+    "pmp-newton": ("solvers.pmp", "PMPSolver", {"method": "newton"}),
+    "pmp-cgmres": ("solvers.pmp", "PMPSolver", {"method": "cgmres"}),
+}
 
-    return IpoptSolver(options)
 
-
-SOLVERS = {"ipopt": _ipopt}
+def available_solvers() -> list[str]:
+    """The names whose backend module imports here."""
+    names = []
+    for name, (module, cls, _) in SOLVERS.items():
+        try:
+            getattr(importlib.import_module(module), cls)
+        except (ImportError, AttributeError):
+            continue
+        names.append(name)
+    return names
 
 
 def make_solver(name: str, options: dict[str, Any] | None = None) -> Solver:
     """A backend by its CLI name; options are the scenario's ``[solver]`` table."""
     if name not in SOLVERS:
         raise ScenarioError("--solver", f"unknown solver {name!r} (available: {', '.join(SOLVERS)})")
-    return SOLVERS[name](dict(options or {}))
+    module, cls, fixed = SOLVERS[name]
+    try:
+        backend = getattr(importlib.import_module(module), cls)
+    except (ImportError, AttributeError) as exc:
+        raise ScenarioError("--solver", f"{name} is not available here ({exc})") from None
+    return backend(dict(options or {}), **fixed)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -26,6 +26,9 @@ class SolveResult:
     lam_u: np.ndarray  # (N, nu) input-bound multipliers, > 0 at the upper bound, < 0 at the lower
     lam_z: np.ndarray  # (N+1, nx) state-bound multipliers
     nu: np.ndarray  # multipliers of the objective bounds J_j ≤ δ_j, ≥ 0, in L = f + ν (J_j − δ_j)
+    # Backend-specific numbers (floats), e.g. a time breakdown or a stationarity residual;
+    # the closed loop logs them per step as stat_<key>.
+    stats: dict[str, float] = field(default_factory=dict)
 
     @classmethod
     def failure(cls, solver: str, ocp: OCP, guess: Guess, status: str, solve_time_s: float = 0.0) -> "SolveResult":
