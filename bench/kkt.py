@@ -9,7 +9,7 @@ bound multipliers are its signed components at active bounds), plus feasibility 
 complementarity of the objective bounds. Stationarity is measured by the natural
 residual ‖U − Π(U − ∇L)‖∞, Π the projection onto the input box: it needs no
 threshold for "active", and it is zero exactly at a KKT point. State bounds
-lbx ≤ z_k ≤ ubx (k ≥ 1) are general constraints of U: their multipliers μ ≥ 0 are
+lbx ≤ z_k ≤ ubx (k ≥ 1, the terminal set at k = N) are general constraints of U: their multipliers μ ≥ 0 are
 estimated by non-negative least squares on the components of ∇L that no input
 bound holds, over the state bounds active within ``active_tol``; the multipliers ν of
 the objective bounds likewise when they are not given, so that a solver's ν can be
@@ -92,7 +92,7 @@ def kkt_report(
     grad_L = grad_f.copy()
     u, zs = U.ravel(), Zs.ravel()
     lb, ub = np.tile(ocp.lbu, ocp.N), np.tile(ocp.ubu, ocp.N)
-    lbx, ubx = np.tile(ocp.lbx, ocp.N), np.tile(ocp.ubx, ocp.N)
+    lbx, ubx = ocp.state_bounds()
     deltas = np.array([d for _, d in scal.bounds])
     J_bounded = np.array([J[j] for j, _ in scal.bounds])
     # Constraints c(U) ≤ 0 whose multipliers are estimated: active objective bounds (when ν is not

@@ -2,7 +2,8 @@
 
     minimise   Σ_i c_i J_i(Z, U)
     subject to z_0 = x̂,  z_{k+1} = F(z_k, u_k)            k = 0 … N−1
-               lbu ≤ u_k ≤ ubu,  lbx ≤ z_k ≤ ubx          (state bounds for k = 1 … N)
+               lbu ≤ u_k ≤ ubu,  lbx ≤ z_k ≤ ubx          (state bounds for k = 1 … N−1)
+               lbx_N ≤ z_N ≤ ubx_N                       (terminal set; lbx, ubx unless given)
                J_j(Z, U) ≤ δ_j                            for the constrained objectives j
 
 with weighted least-squares objectives
@@ -49,6 +50,19 @@ class OCP:
     np_stage: int  # parameters per stage node, p_0 … p_N
     state_names: tuple[str, ...]
     input_names: tuple[str, ...]
+    lbx_N: np.ndarray | None = None  # terminal-state bounds, e.g. a terminal constraint z_N = 0
+    ubx_N: np.ndarray | None = None
+
+    @property
+    def terminal_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lbx_N, ubx_N): the bounds on z_N."""
+        return (self.lbx if self.lbx_N is None else self.lbx_N, self.ubx if self.ubx_N is None else self.ubx_N)
+
+    def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds on (z_1, …, z_N) stacked stage by stage: (N·nx,) each."""
+        lbN, ubN = self.terminal_bounds
+        return (np.concatenate([np.tile(self.lbx, self.N - 1), lbN]),
+                np.concatenate([np.tile(self.ubx, self.N - 1), ubN]))
 
     @property
     def nx(self) -> int:

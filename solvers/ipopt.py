@@ -101,12 +101,11 @@ class IpoptSolver:
             })
         solver = ca.nlpsol("ipopt", "ipopt", {"x": w, "p": ca.vertcat(ca.vec(P), c), "f": f, "g": ca.vertcat(*g)}, opts)
         lb, ub = [], []
-        for k in range(N + 1):
-            lb.append(ocp.lbx)  # the z_0 block is overwritten with x̂ at every solve
-            ub.append(ocp.ubx)
-            if k < N:
-                lb.append(ocp.lbu)
-                ub.append(ocp.ubu)
+        for k in range(N):
+            lb += [ocp.lbx, ocp.lbu]  # the z_0 block is overwritten with x̂ at every solve
+            ub += [ocp.ubx, ocp.ubu]
+        lb.append(ocp.terminal_bounds[0])
+        ub.append(ocp.terminal_bounds[1])
         return solver, np.concatenate(lb), np.concatenate(ub)
 
     # -- solve ----------------------------------------------------------------------
