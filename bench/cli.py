@@ -1,4 +1,4 @@
-"""The ``mompc`` command: solve, simulate, reproduce.
+"""The ``mompc`` command: solve, simulate, reproduce, compare, report.
 
 Bad input ends with one line ``error: <field>: <what is wrong>`` on stderr and exit code 2.
 """
@@ -104,6 +104,52 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _names(field: str, value: str | None, known: Sequence[str]) -> list[str] | None:
+    """A comma-separated list of names, each one of ``known``."""
+    if value is None:
+        return None
+    names = [v.strip() for v in value.split(",") if v.strip()]
+    unknown = [n for n in names if n not in known]
+    if unknown or not names:
+        raise ScenarioError(field, f"unknown name(s) {', '.join(unknown) or repr(value)} (known: {', '.join(known)})")
+    return names
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from bench.backends import configurations
+    from bench.compare import DEFAULT_SCENARIOS, HORIZONS, SCENARIO_DIR, run_compare
+    from problems.validate import integer
+    from solvers import available_solvers
+
+    solvers = _names("--solvers", args.solvers, available_solvers())
+    scenarios = _names("--scenarios", args.scenarios, sorted(p.stem for p in SCENARIO_DIR.glob("*.toml")))
+    steps = None if args.steps is None else integer("--steps", args.steps, 1, 100_000)
+    out = _output_dir(args.out, "index.html")
+    configs = configurations(solvers)
+    print(f"comparing {len(configs)} configurations ({', '.join(c.label for c in configs)}) "
+          f"on {', '.join(scenarios or DEFAULT_SCENARIOS)}", file=sys.stderr)
+    results = run_compare(out, tuple(scenarios or DEFAULT_SCENARIOS), configs,
+                          () if args.no_scaling else HORIZONS, steps)
+    return _report([results], out)
+
+
+def _report(paths: Sequence[str | Path], out: Path) -> int:
+    from reports.comparison import load_results, write_report
+
+    try:
+        results = load_results(paths)
+    except ValueError as exc:
+        raise ScenarioError("RESULTS", str(exc)) from None
+    summary = write_report(results, out)
+    print(f"report: {out / 'index.html'} and {out / 'README.md'}", file=sys.stderr)
+    print(dumps(summary, indent=2))
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    return _report(args.results, _output_dir(args.out, "index.html"))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="mompc", description="Multi-objective MPC path following of an AUV: solver benchmark.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -122,6 +168,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--solver", default="ipopt")
     p.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run (default 20)")
     p.set_defaults(fn=cmd_reproduce)
+    p = sub.add_parser("compare", help="every available backend on the paper's scenarios, then the report")
+    p.add_argument("--out", required=True, help="output directory (results/ and the report)")
+    p.add_argument("--solvers", help="comma-separated backends (default: every available one)")
+    p.add_argument("--scenarios", help="comma-separated scenario names from scenarios/ (default: paper-ws,paper-lo)")
+    p.add_argument("--steps", type=int, help="closed-loop steps per run (default: the scenario's duration)")
+    p.add_argument("--no-scaling", action="store_true", help="skip the horizon-scaling study")
+    p.set_defaults(fn=cmd_compare)
+    p = sub.add_parser("report", help="the comparison report from result files")
+    p.add_argument("results", nargs="+", help="result files or directories (searched recursively)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.set_defaults(fn=cmd_report)
     return parser
 
 

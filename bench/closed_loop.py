@@ -92,8 +92,11 @@ def stderr_progress(label: str, every: int = 20) -> Callable[[int, int, dict], N
     return report
 
 
-def write_run(log: ClosedLoopLog, out_dir: str | FsPath, label: str | None = None) -> dict:
-    """Write trajectory.csv, summary.json, path.csv and run.json (formats in docs/formats.md)."""
+def write_run(log: ClosedLoopLog, out_dir: str | FsPath, label: str | None = None, extra: dict | None = None) -> dict:
+    """Write trajectory.csv, summary.json, path.csv and run.json (formats in docs/formats.md).
+
+    ``extra`` adds keys to run.json (a comparison's backend name and solver options).
+    """
     out = FsPath(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     # A backend's own per-step numbers (SolveResult.stats) follow the fixed columns.
@@ -125,6 +128,7 @@ def write_run(log: ClosedLoopLog, out_dir: str | FsPath, label: str | None = Non
         "vs_min": float(log.problem.ocp.lbu[3]), "vs_max": float(log.problem.ocp.ubu[3]),
         "horizon": sc.horizon, "dt": sc.dt, "weights": sc.weights_name,
         "path": {"type": sc.path.kind, **sc.path.params},
+        **(extra or {}),
     }
     write_json(out / "run.json", meta)
     return summary

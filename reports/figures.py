@@ -8,6 +8,8 @@ Each closed-loop run is a directory holding ``trajectory.csv``, ``path.csv`` and
 * :func:`plot_inputs`          -- Fig. 3 / Fig. 6: thrust inputs Fu, Fv, Fr and the path input vs, with bounds.
 * :func:`plot_value_functions` -- Fig. 7: value functions J1* and J2 over time (log scale).
 * :func:`plot_solve_times`     -- (not in the paper) per-step solve-time distribution of each run.
+* :func:`plot_inputs_overlay`, :func:`plot_values_overlay` -- Figs. 3/6 and 7 with several runs overlaid.
+* :func:`plot_scaling`         -- (not in the paper) solve time over the horizon N, log-log, fitted slopes.
 
 Steps where the solver failed (``success`` is False) are marked with red crosses on
 every plot over time (and on the path plot), so they are not mistaken for good steps.
@@ -330,3 +332,77 @@ def plot_solve_times(runs: list[Run], out_png: str | Path, title: str) -> None:
     ax.grid(True, axis="y", which="both", alpha=0.3)
     _legend(ax, fontsize="small", **_OUTSIDE)
     _save(fig, out_png)
+
+
+def plot_inputs_overlay(runs: list[Run], out_png: str | Path, title: str) -> None:
+    """Fig. 3 / Fig. 6 for several runs: each input of each run as held steps, with the bounds."""
+    _check_runs(runs)
+    meta = runs[0].meta
+    fmax = [float(f) for f in meta["force_max"]]
+    panels = [("Fu", "$F_u$ [N]", (-fmax[0], fmax[0])), ("Fv", "$F_v$ [N]", (-fmax[1], fmax[1])),
+              ("Fr", r"$F_r$ [N$\cdot$m]", (-fmax[2], fmax[2])), ("vs", "$v_s$ [m/s]", (meta["vs_min"], meta["vs_max"]))]
+    fig, axes = plt.subplots(4, 1, sharex=True, figsize=(9.5, 8.5))
+    for ax, (col, ylabel, bounds) in zip(axes, panels):
+        for i, run in enumerate(runs):
+            ax.plot(run.traj["t"], _steps(run.traj[col].to_numpy(dtype=float)), drawstyle="steps-post",
+                    color=_color(i), lw=1.1, alpha=0.85, label=run.label)
+        shown = [float(b) for b in bounds if b is not None and np.isfinite(float(b))
+                 and (col != "vs" or abs(float(b)) <= _BOUND_SHOWN_MAX)]  # far-off vs bounds would flatten the plot
+        for j, b in enumerate(shown):
+            ax.axhline(b, color="k", ls="--", lw=0.9, label="bound" if j == 0 else None)
+        ax.set_ylabel(ylabel)
+        ax.grid(True, alpha=0.3)
+    handles, labels = axes[0].get_legend_handles_labels()
+    axes[0].legend(handles, labels, fontsize="small", **_OUTSIDE)
+    axes[0].set_title(title)
+    axes[-1].set_xlabel("t [s]")
+    fig.align_ylabels(axes)
+    fig.tight_layout()
+    _save(fig, out_png)
+
+
+def plot_values_overlay(runs: list[Run], out_png: str | Path, title: str) -> None:
+    """Fig. 7 for several runs: J1 (J1* under LO) and J2 of the applied plans, log y-axes."""
+    _check_runs(runs)
+    fig, axes = plt.subplots(2, 1, sharex=True, figsize=(9.5, 6))
+    for i, run in enumerate(runs):
+        traj = run.traj
+        star = traj["J1_star"].to_numpy(dtype=float)
+        j1 = star if np.isfinite(star).any() else traj["J1"].to_numpy(dtype=float)
+        for ax, v in zip(axes, (j1, traj["J2"].to_numpy(dtype=float))):
+            ax.semilogy(traj["t"], _positive(v), color=_color(i), lw=1.2, label=run.label)
+    is_lo = str(runs[0].meta.get("formulation", "")).lower() == "lo"
+    axes[0].set_ylabel("$J_1^*$ (stage 1)" if is_lo else "$J_1$")
+    axes[1].set_ylabel("$J_2^*$ (stage 2)" if is_lo else "$J_2$")
+    for ax in axes:
+        ax.grid(True, which="both", alpha=0.3)
+    _legend(axes[0], fontsize="small", **_OUTSIDE)
+    axes[0].set_title(title)
+    axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    _save(fig, out_png)
+
+
+def plot_scaling(table: pd.DataFrame, out_png: str | Path, title: str) -> dict[str, float]:
+    """Median warm step time over the horizon N per solver, log-log, with fitted slopes.
+
+    ``table`` has columns solver, horizon, median_step_s; returns the slope per solver
+    (least squares of log t on log N).
+    """
+    fig, ax = plt.subplots(figsize=(8, 5))
+    slopes: dict[str, float] = {}
+    for i, (solver, rows) in enumerate(table.groupby("solver", sort=False)):
+        rows = rows.sort_values("horizon")
+        ok = rows["median_step_s"].notna() & (rows["median_step_s"] > 0)
+        N, t = rows["horizon"][ok].to_numpy(float), rows["median_step_s"][ok].to_numpy(float) * 1e3
+        if len(N) >= 2:
+            slopes[solver] = float(np.polyfit(np.log(N), np.log(t), 1)[0])
+        label = f"{solver} (slope {slopes[solver]:.2f})" if solver in slopes else solver
+        ax.loglog(N, t, "o-", color=_color(i), lw=1.3, label=label)
+    ax.set_xlabel("horizon N")
+    ax.set_ylabel("median solve time per warm step [ms]")
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    _legend(ax, fontsize="small", **_OUTSIDE)
+    _save(fig, out_png)
+    return slopes

@@ -1,0 +1,70 @@
+"""Small synthetic result files with known numbers, for the report tests."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pandas as pd
+
+DT = 0.1
+# Per-step solve times [s]: ipopt has one step over dt; "fastqp" fails its third step.
+TIMES = {"ipopt": [0.002, 0.002, 0.004, 0.002, 0.2], "fastqp": [0.001, 0.001, 0.003, 0.001, 0.001]}
+SUCCESS = {"ipopt": [True] * 5, "fastqp": [True, True, False, True, True]}
+ITERATIONS = {"ipopt": [10, 8, 6, 6, 5], "fastqp": [3, 3, 50, 2, 2]}
+
+
+def write_run(root: Path, scenario: str, solver: str) -> Path:
+    d = root / "runs" / scenario / solver
+    d.mkdir(parents=True)
+    rows = []
+    for k in range(6):
+        last = k == 5
+        rows.append({
+            "t": k * DT, "x": 0.1 * k, "y": 0.5 - 0.1 * k, "psi": 0.0, "u": 0.2 + 0.05 * k, "v": 0.0, "r": 0.0,
+            "s": 0.1 * k, "Fu": None if last else 10.0 * k, "Fv": None if last else -5.0, "Fr": None if last else 1.0,
+            "vs": None if last else 0.5, "alpha": None if last else 0.9, "nu": None, "J1": None if last else 1.0 / (k + 1),
+            "J2": None if last else 2.0, "solve_time_s": None if last else TIMES[solver][k],
+            "status": None if last else ("ok" if SUCCESS[solver][k] else "Maximum_Iterations_Exceeded"),
+            "success": None if last else SUCCESS[solver][k], "J1_star": None, "delta": None,
+            "iterations": None if last else ITERATIONS[solver][k], "sdot": None,
+        })
+    pd.DataFrame(rows).to_csv(d / "trajectory.csv", index=False)
+    pd.DataFrame({"s": [0.0, 1.0], "x": [0.0, 1.0], "y": [0.0, 0.0]}).to_csv(d / "path.csv", index=False)
+    (d / "run.json").write_text(json.dumps({
+        "label": solver, "backend": solver, "scenario": scenario, "solver": solver, "formulation": "ws",
+        "u_ref": 0.5, "force_max": [500, 500, 500], "vs_min": 0.0, "vs_max": 2.0, "dt": DT,
+    }))
+    (d / "summary.json").write_text(json.dumps({
+        "steps": 5, "failed_steps": SUCCESS[solver].count(False), "final_path_error": 0.01,
+        "rms_path_error_second_half": 0.02 if solver == "ipopt" else 0.03, "mean_surge_last_5s": 0.4,
+    }))
+    return d
+
+
+def write_results(root: Path) -> Path:
+    """Two backends on one scenario, a solve study, a scaling study, an environment, a benchmark file."""
+    for solver in TIMES:
+        write_run(root, "synt-ws", solver)
+    solves = []
+    for solver, gaps in (("ipopt", [0.0, 1e-9]), ("fastqp", [2e-7, None])):
+        for step, gap in zip((20, 40), gaps):
+            solves.append({"scenario": "synt-ws", "solver": solver, "backend": solver, "case": "ws", "start": "cold",
+                           "step": step, "t": step * DT, "status": "ok" if gap is not None else "failed",
+                           "success": gap is not None, "solve_time_s": 0.003 if solver == "ipopt" else 0.001,
+                           "iterations": 7, "objective": 10.0, "ref_objective": 10.0, "objective_gap_rel": gap,
+                           "u_gap_rel": gap, "kkt": None if gap is None else 1e-9, "agrees": gap is not None})
+    pd.DataFrame(solves).to_csv(root / "solves.csv", index=False)
+    scaling = [{"scenario": "synt-ws", "solver": s, "backend": s, "horizon": N, "steps": 25, "failed_steps": 0,
+                "median_step_s": c * N, "p95_step_s": c * N, "max_step_s": c * N, "median_iterations": 3, "status": ""}
+               for s, c in (("ipopt", 1e-4), ("fastqp", 1e-5)) for N in (10, 20, 40)]
+    pd.DataFrame(scaling).to_csv(root / "scaling.csv", index=False)
+    (root / "environment.json").write_text(json.dumps({
+        "date_utc": "2026-12-12T00:00:00+00:00", "cpu_model": "Test CPU", "cpu_count": 2, "affinity_cpus": 2,
+        "platform": "test", "python": "3.11", "packages": {"casadi": "3.8"}, "git_commit": "abc123", "git_dirty": False,
+    }))
+    (root / "bench.json").write_text(json.dumps({"machine_info": {}, "benchmarks": [
+        {"group": "warm solve: synt-ws", "name": "test_warm[ipopt]", "params": {"config": "ipopt"},
+         "stats": {"median": 0.003, "min": 0.002, "iqr": 0.0005, "rounds": 10}, "extra_info": {"iterations": 5}},
+    ]}))
+    return root
