@@ -38,7 +38,7 @@ SCALING_COLUMNS = (
 
 
 @dataclass
-class _Problem:
+class StudyProblem:
     """One scalarised problem at one state, with the reference's answer."""
 
     case: str
@@ -63,7 +63,7 @@ def _state(log: ClosedLoopLog, k: int) -> tuple[np.ndarray, float]:
     return np.array([row[n] for n in names], dtype=float), vs_prev
 
 
-def _problems_at(problem: MOMPCProblem, log: ClosedLoopLog, k: int, ref_solver) -> list[_Problem]:
+def problems_at(problem: MOMPCProblem, log: ClosedLoopLog, k: int, ref_solver) -> list[StudyProblem]:
     """The problems of step k (s_r,0 = s(t_k)), warm-started from the reference at step k − 1."""
     out = []
     prev: dict[str, SolveResult] = {}
@@ -83,7 +83,7 @@ def _problems_at(problem: MOMPCProblem, log: ClosedLoopLog, k: int, ref_solver) 
             ref = _guarded(ref_solver, problem.ocp, z0, P, scal, cold)
             now[case] = ref
             if j == k:
-                out.append(_Problem(case, z0, P, scal, prev[case].as_guess().shifted() if case in prev else None, ref))
+                out.append(StudyProblem(case, z0, P, scal, prev[case].as_guess().shifted() if case in prev else None, ref))
         if problem.scenario.formulation == "lo" and now["lo1"].success:
             r1 = now["lo1"]
             scal = Scalarization((0.0, 1.0), ((0, problem.scenario.lo_delta(float(r1.J[0]))),))
@@ -94,12 +94,12 @@ def _problems_at(problem: MOMPCProblem, log: ClosedLoopLog, k: int, ref_solver) 
                 if "lo2" in prev:
                     p = prev["lo2"].as_guess().shifted()
                     warm = Guess(r1.Z, r1.U, p.lam_dyn, p.lam_u, p.lam_z, p.nu)
-                out.append(_Problem("lo2", z0, P, scal, warm, ref))
+                out.append(StudyProblem("lo2", z0, P, scal, warm, ref))
         prev = now
     return out
 
 
-def _row(problem: MOMPCProblem, config: Configuration, pb: _Problem, start: str, r: SolveResult, step: int) -> dict:
+def _row(problem: MOMPCProblem, config: Configuration, pb: StudyProblem, start: str, r: SolveResult, step: int) -> dict:
     f_ref = pb.ref.objective if pb.ref.success else math.nan
     finite = r.success and np.all(np.isfinite(r.U))
     gap = (r.objective - f_ref) / max(1.0, abs(f_ref)) if finite else math.nan
@@ -118,7 +118,7 @@ def solve_study(problem: MOMPCProblem, log: ClosedLoopLog, configs: Iterable[Con
                 steps: Iterable[int], progress: Callable[[str], None] | None = None) -> list[dict]:
     """Rows of SOLVE_COLUMNS: every configuration on the problems of the sampled steps of ``log``."""
     ref_solver = reference()
-    problems = {k: _problems_at(problem, log, k, ref_solver) for k in steps if k < len(log.rows) - 1}
+    problems = {k: problems_at(problem, log, k, ref_solver) for k in steps if k < len(log.rows) - 1}
     rows = []
     for config in configs:
         if config.closed_loop_only:

@@ -1,63 +1,153 @@
-"""Benchmarks (``pytest bench --benchmark-only``): time per closed-loop step of each backend.
+"""Benchmarks: ``pytest bench --benchmark-only`` (kept out of the default test run).
 
-Performance targets are read off these numbers (medians in one run), never asserted by
-a timed test. The closed-loop benchmark stores the per-step solve-time distribution
-(median, p95, max, iterations) in ``extra_info``.
+Every available backend configuration (bench/backends.py) on the paper's WS and LO
+scenarios, at the state of step 20 of the reference closed loop:
+
+* ``cold solve`` / ``warm solve``: one OCP solve (WS (14), or LO stage 2 (18b) with the
+  reference's δ) from the nominal start, or from the reference's previous solution shifted;
+* ``closed-loop step``: one sampling instant of Algorithm 1 or 2 from the previous plan;
+* ``closed loop``: the whole 200-step run, once, with the per-step distribution in extra_info;
+* ``scaling N=…``: the WS closed-loop step at N = 10, 20, 40, 80.
+
+Groups hold the same work for every backend, so ``--benchmark-group-by=group`` compares
+backends; save with ``--benchmark-autosave`` and compare runs with
+``pytest-benchmark compare``. Each benchmark asserts that the solve succeeded and that its
+objective agrees with the reference (IPOPT at tol 1e-10) within the configuration's
+stated tolerance, so a fast wrong answer fails instead of looking good. Targets are
+read off these numbers (medians in one run), never asserted as timings.
 """
 
 from __future__ import annotations
 
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from bench.backends import Configuration, configurations, reference
 from bench.closed_loop import run_closed_loop
 from bench.controller import MOMPCController
+from bench.studies import problems_at
 from problems.mompc import build_problem
 from problems.scenario import load_scenario
-from solvers import available_solvers, make_solver
 
-SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+CONFIGS = configurations()
+SINGLE = [c for c in CONFIGS if not c.closed_loop_only]
+STEP = 20  # the benchmarked state: t = 2 s of the paper's run
+# One real-time iteration (a single QP from the shifted plan) is not a converged solve: its
+# objective is checked against the reference to this relative tolerance instead.
+RTI_AGREEMENT = 1e-2
 
 
-def _problem(name: str, horizon: int = 10):
-    scenario = load_scenario(SCENARIOS / f"{name}.toml")
-    return build_problem(scenario.with_(horizon=horizon))
+def _ids(configs: list[Configuration]) -> list[str]:
+    return [c.label for c in configs]
 
 
-@pytest.mark.parametrize("solver_name", available_solvers())
+@lru_cache(maxsize=None)
+def _problem(scenario: str, horizon: int = 10):
+    return build_problem(load_scenario(SCENARIO_DIR / f"{scenario}.toml").with_(horizon=horizon))
+
+
+@lru_cache(maxsize=None)
+def _reference_log(scenario: str, horizon: int = 10):
+    return run_closed_loop(_problem(scenario, horizon), reference(), steps=STEP + 1)
+
+
+@lru_cache(maxsize=None)
+def _case(scenario: str, horizon: int = 10):
+    """The last problem of step STEP (WS, or LO stage 2), with the reference's solution."""
+    return problems_at(_problem(scenario, horizon), _reference_log(scenario, horizon), STEP, reference())[-1]
+
+
+def _gap(objective: float, ref: float) -> float:
+    return abs(objective - ref) / max(1.0, abs(ref))
+
+
+def _tolerance(config: Configuration) -> float:
+    return RTI_AGREEMENT if config.closed_loop_only else config.objective_agreement
+
+
+@pytest.mark.parametrize("config", SINGLE, ids=_ids(SINGLE))
+@pytest.mark.parametrize("start", ["cold", "warm"])
 @pytest.mark.parametrize("scenario", ["paper-ws", "paper-lo"])
-def test_closed_loop(benchmark, solver_name, scenario):
-    """The paper's scenario, 200 steps at N = 10: per-step solve times."""
-    pb = _problem(scenario)
-    log = benchmark.pedantic(lambda: run_closed_loop(pb, make_solver(solver_name)), rounds=1, iterations=1)
-    times = log.column("solve_time_s")[:-1]
-    its = log.column("iterations")[:-1]
-    benchmark.extra_info.update({
-        "median_step_s": float(np.median(times)), "p95_step_s": float(np.percentile(times, 95)),
-        "max_step_s": float(np.max(times)), "median_iterations": float(np.median(its)),
-        "failed_steps": int(sum(not r["success"] for r in log.rows[:-1])),
-    })
+def test_solve(benchmark, scenario, start, config):
+    pb, case = _problem(scenario), _case(scenario)
+    benchmark.group = f"{start} solve: {scenario} ({case.case})"
+    guess = pb.cold_start(case.z0, case.P) if start == "cold" else case.warm
+    solver = config.make()
+    r = benchmark(solver.solve, pb.ocp, case.z0, case.P, case.scal, guess)
+    benchmark.extra_info.update(iterations=r.iterations, status=r.status,
+                                objective_gap=_gap(r.objective, case.ref.objective))
+    assert r.success, r.status
+    assert _gap(r.objective, case.ref.objective) <= config.objective_agreement
 
 
-@pytest.mark.parametrize("solver_name", available_solvers())
-@pytest.mark.parametrize("horizon", [10, 20, 40, 80])
-def test_warm_ws_step(benchmark, solver_name, horizon):
-    """One warm-started WS solve at t = 2 s of the paper's run: the hot path of Algorithm 1."""
-    pb = _problem("paper-ws", horizon)
-    log = run_closed_loop(pb, make_solver(solver_name), steps=20)
-    row = log.rows[-1]
-    xi = np.array([row[k] for k in ("x", "y", "psi", "u", "v", "r", "s")])
-    controller = MOMPCController(pb, make_solver(solver_name))
-    vs_prev = log.rows[-2]["vs"]
-    controller.decide(xi, vs_prev, xi[6])  # sets the warm start
-    plan = controller._plan
+def _step_benchmark(benchmark, config: Configuration, scenario: str, horizon: int) -> None:
+    pb, log = _problem(scenario, horizon), _reference_log(scenario, horizon)
+    row = log.rows[STEP]
+    names = ("x", "y", "psi", "u", "v", "r", "s")
+    xi = np.array([row[k] for k in names])
+    vs_prev = log.rows[STEP - 1]["vs"]
+    controller = MOMPCController(pb, config.make())
+    # The previous plan: the backend's own decision at the previous state.
+    prev = log.rows[STEP - 1]
+    controller.decide(np.array([prev[k] for k in names]), log.rows[STEP - 2]["vs"], prev["s"])
+    plan, stage1 = controller._plan, controller._stage1
 
     def step():
-        controller._plan = plan
+        controller._plan, controller._stage1 = plan, stage1
         return controller.decide(xi, vs_prev, xi[6])
 
     d = benchmark(step)
-    assert d.success
-    benchmark.extra_info["iterations"] = d.iterations
+    ref = _case(scenario, horizon).ref
+    benchmark.extra_info.update(iterations=d.iterations, status=d.status, objective_gap=_gap(d.result.objective, ref.objective))
+    assert d.success, d.status
+    assert _gap(d.result.objective, ref.objective) <= _tolerance(config)
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=_ids(CONFIGS))
+@pytest.mark.parametrize("scenario", ["paper-ws", "paper-lo"])
+def test_closed_loop_step(benchmark, scenario, config):
+    benchmark.group = f"closed-loop step: {scenario}"
+    _step_benchmark(benchmark, config, scenario, 10)
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=_ids(CONFIGS))
+@pytest.mark.parametrize("horizon", [10, 20, 40, 80])
+def test_scaling(benchmark, horizon, config):
+    benchmark.group = f"scaling: paper-ws closed-loop step, N = {horizon}"
+    _step_benchmark(benchmark, config, "paper-ws", horizon)
+
+
+@lru_cache(maxsize=None)
+def _reference_run(scenario: str):
+    return run_closed_loop(_problem(scenario), reference())
+
+
+# RMS distance of the closed-loop (x, y) trajectory to the reference's that counts as tracking it.
+TRACKING_RMS_M = 1e-2
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=_ids(CONFIGS))
+@pytest.mark.parametrize("scenario", ["paper-ws", "paper-lo"])
+def test_closed_loop(benchmark, scenario, config):
+    """The paper's scenario, 200 steps at N = 10, once: the per-step distribution."""
+    benchmark.group = f"closed loop: {scenario}, 200 steps"
+    pb = _problem(scenario)
+    log = benchmark.pedantic(lambda: run_closed_loop(pb, config.make()), rounds=1, iterations=1)
+    times = log.column("solve_time_s")[:-1]
+    its = log.column("iterations")[:-1]
+    ref = _reference_run(scenario)
+    n = min(len(log.rows), len(ref.rows))
+    xy = np.column_stack([log.column("x")[:n] - ref.column("x")[:n], log.column("y")[:n] - ref.column("y")[:n]])
+    rms = float(np.sqrt(np.mean(np.sum(xy ** 2, axis=1))))
+    failed = int(sum(not r["success"] for r in log.rows[:-1]))
+    benchmark.extra_info.update({
+        "median_step_s": float(np.median(times)), "p95_step_s": float(np.percentile(times, 95)),
+        "max_step_s": float(np.max(times)), "median_iterations": float(np.median(its)),
+        "failed_steps": failed, "xy_rms_vs_reference_m": rms,
+    })
+    assert failed == 0
+    assert rms <= TRACKING_RMS_M
