@@ -94,13 +94,17 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from bench.reproduce import PAPER_DT, reproduce
     from problems.scenario import MAX_STEPS
     from problems.validate import number
-    from solvers import make_solver
+    from solvers import available_solvers, make_solver
 
-    make_solver(args.solver)  # an unknown name fails before any work
+    names = available_solvers() if args.solver == "all" else list(dict.fromkeys(n.strip() for n in args.solver.split(",")))
+    for name in names:
+        make_solver(name)  # an unknown name fails before any work
+    if names[0] != "ipopt" and "ipopt" in names:
+        names = ["ipopt"] + [n for n in names if n != "ipopt"]  # the reference runs the experiments
     duration = number("--duration", args.duration, positive=True)
     if duration / PAPER_DT > MAX_STEPS:
         raise ScenarioError("--duration", f"gives {duration / PAPER_DT:.3g} steps; at most {MAX_STEPS}")
-    reproduce(_output_dir(args.out, "claims.csv"), solver_name=args.solver, duration=duration)
+    reproduce(_output_dir(args.out, "claims.csv"), solver_names=tuple(names), duration=duration)
     return 0
 
 
@@ -165,7 +169,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.set_defaults(fn=fn)
     p = sub.add_parser("reproduce", help="Section VI of the paper under both convention presets")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--solver", default="ipopt")
+    p.add_argument("--solver", default="ipopt",
+                   help="a backend, a comma-separated list, or 'all' (claims per backend; the first runs the experiments)")
     p.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run (default 20)")
     p.set_defaults(fn=cmd_reproduce)
     p = sub.add_parser("compare", help="every available backend on the paper's scenarios, then the report")

@@ -8,6 +8,10 @@ Runs (each written to ``OUT/runs/<label>/`` as soon as it finishes):
   surge), and LO for larger ε (the trade-off between monotone J1* and the speed assignment).
 Then the claims table (``claims.csv``), the experiments table (``experiments.csv``), the
 figures and ``REPRODUCTION.md`` (see reports/reproduction.py).
+
+With several solvers, the first runs everything above; each other one runs the claims'
+runs (WS for every β, LO at the default ε, under each preset) into
+``OUT/backends/<solver>/<label>/``, and its claims join ``claims.csv`` under its name.
 """
 
 from __future__ import annotations
@@ -43,19 +47,23 @@ def paper_scenario(formulation: str, conventions: str, duration: float) -> Scena
     }, name=f"{conventions}-{formulation}")
 
 
-def reproduce(out: str | FsPath, solver_name: str = "ipopt", duration: float = 20.0) -> FsPath:
+def reproduce(out: str | FsPath, solver_names: tuple[str, ...] = ("ipopt",), duration: float = 20.0) -> FsPath:
     out = FsPath(out)
     runs_dir = out / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     claims, experiments = [], []
+    solver_name = solver_names[0]
 
-    def run(label: str, scenario: Scenario) -> ClosedLoopLog:
-        print(f"[{time.perf_counter() - started:5.1f} s] {label}", file=sys.stderr, flush=True)
-        solver = make_solver(solver_name, scenario.solver_options)
+    def run(label: str, scenario: Scenario, name: str = solver_name, into: FsPath = runs_dir) -> ClosedLoopLog:
+        print(f"[{time.perf_counter() - started:5.1f} s] {label} ({name})", file=sys.stderr, flush=True)
+        solver = make_solver(name, scenario.solver_options)
         log = run_closed_loop(build_problem(scenario), solver, progress=stderr_progress(label, every=100))
-        write_run(log, runs_dir / label, label=label)
+        write_run(log, into / label, label=label)
         return log
+
+    def claim_rows(found: list, name: str) -> list[dict]:
+        return [{"solver": name, **c.row()} for c in found]
 
     def experiment(label: str, log: ClosedLoopLog, purpose: str) -> None:
         n_inc, _ = increases(log.column("J1_star")[:-1])
@@ -74,10 +82,10 @@ def reproduce(out: str | FsPath, solver_name: str = "ipopt", duration: float = 2
     for conv in PRESETS:
         ws = paper_scenario("ws", conv, duration)
         logs = {b: run(f"ws-{conv}-beta{b:g}", ws.with_(beta=b)) for b in BETAS}
-        claims += [c.row() for c in ws_claims(logs, conv)]
+        claims += claim_rows(ws_claims(logs, conv), solver_name)
         lo = paper_scenario("lo", conv, duration)
         lo_log = run(f"lo-{conv}", lo)
-        claims += [c.row() for c in lo_claims(lo_log, conv)]
+        claims += claim_rows(lo_claims(lo_log, conv), solver_name)
         experiment(f"ws-{conv}-beta1", logs[1.0], "WS as printed")
         experiment(f"lo-{conv}", lo_log, "LO as printed (default ε)")
         for eps in LO_EPSILON_REL[1:]:
@@ -93,6 +101,15 @@ def reproduce(out: str | FsPath, solver_name: str = "ipopt", duration: float = 2
     sc = ws.with_(conventions=replace(ws.conventions, input_reference="feedforward"))
     experiment(label, run(label, sc), "paper preset, input penalty on ω − ω_ref")
     _write_csv(out / "experiments.csv", experiments)
+
+    for name in solver_names[1:]:
+        into = out / "backends" / name
+        for conv in PRESETS:
+            ws = paper_scenario("ws", conv, duration)
+            logs = {b: run(f"ws-{conv}-beta{b:g}", ws.with_(beta=b), name, into) for b in BETAS}
+            claims += claim_rows(ws_claims(logs, conv), name)
+            claims += claim_rows(lo_claims(run(f"lo-{conv}", paper_scenario("lo", conv, duration), name, into), conv), name)
+            _write_csv(out / "claims.csv", claims)
 
     from reports.reproduction import write_reproduction_report
 

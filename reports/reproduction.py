@@ -85,6 +85,19 @@ def _findings(experiments: pd.DataFrame) -> list[str]:
     return lines
 
 
+def _by_backend(claims: pd.DataFrame) -> list[str]:
+    """Claims × backends: the measured value and the verdict of every backend that ran them."""
+    solvers = list(dict.fromkeys(claims["solver"]))
+    if len(solvers) < 2:
+        return []
+    cell = claims.assign(v=claims["measured"].astype(str) + " (" + claims["holds"].str.replace("**", "") + ")")
+    wide = cell.pivot_table(index=["claim", "conventions"], columns="solver", values="v", aggfunc="first", sort=False)
+    wide = wide[solvers].reset_index()
+    counts = ", ".join(f"{s}: {int((claims[claims['solver'] == s]['holds'] == 'holds').sum())} of "
+                       f"{int((claims['solver'] == s).sum())}" for s in solvers)
+    return ["## Claims by backend", "", f"Claims that hold: {counts}.", "", _markdown_table(wide), ""]
+
+
 def write_reproduction_report(out: str | Path) -> Path:
     out = Path(out)
     claims = pd.read_csv(out / "claims.csv")
@@ -102,18 +115,24 @@ def write_reproduction_report(out: str | Path) -> Path:
             "max solve [ms]": f"{1e3 * s['max_solve_time_s']:.2f}",
         })
     figures = _figures(out)
+    if "solver" not in claims.columns:
+        claims.insert(0, "solver", "ipopt")
     claims = claims.assign(holds=claims["holds"].map({True: "holds", False: "**does not hold**"}))
-    held = (claims["holds"] == "holds").sum()
+    primary = claims["solver"].iloc[0]
+    main = claims[claims["solver"] == primary]
+    held = (main["holds"] == "holds").sum()
     text = [
         "# Reproduction of Section VI",
         "",
-        f"{held} of {len(claims)} claim checks hold. Each claim is measured under the paper's text conventions "
-        "(`paper`) and the authors' published code conventions (`authors`); the criteria state every threshold.",
+        f"{held} of {len(main)} claim checks hold with {primary}. Each claim is measured under the paper's text "
+        "conventions (`paper`) and the authors' published code conventions (`authors`); the criteria state every "
+        "threshold.",
         "",
         "## Claims",
         "",
-        _markdown_table(claims),
+        _markdown_table(main.drop(columns="solver")),
         "",
+        *_by_backend(claims),
         "## What explains the mismatches",
         "",
         *_findings(experiments),

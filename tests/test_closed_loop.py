@@ -103,7 +103,7 @@ def test_reproduce_writes_claims_figures_and_report(tmp_path):
     assert main(["reproduce", "--out", str(out), "--duration", "2"]) == 0
     claims = (out / "claims.csv").read_text().splitlines()
     assert len(claims) == 1 + 2 * 10
-    assert claims[0] == "claim,conventions,measured,criterion,holds"
+    assert claims[0] == "solver,claim,conventions,measured,criterion,holds"
     report = (out / "REPRODUCTION.md").read_text()
     assert report.count("![") == 15
     for line in report.splitlines():
