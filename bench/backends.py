@@ -57,5 +57,10 @@ def configurations(names: list[str] | None = None) -> list[Configuration]:
     return configs
 
 
+def tight_options(name: str) -> dict[str, Any]:
+    """The backend's options at the reference's tolerance, where it has a ``tol`` option."""
+    return {"tol": REFERENCE_OPTIONS["tol"]} if _accepts(name, "tol") else {}
+
+
 def reference() -> Solver:
     return make_solver(REFERENCE, REFERENCE_OPTIONS)

@@ -10,15 +10,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from bench.closed_loop import ClosedLoopLog
-from bench.metrics import convergence_time, integrated_path_error, mean_surge_last
+from bench.metrics import (
+    BOUND_TOL, CONVERGED_M, MONOTONE_RTOL, SURGE_TOL_MPS, convergence_time, increases, integrated_path_error,
+    mean_surge_last,
+)
 
-CONVERGED_M = 0.05  # path error below which the vehicle counts as on the path [m]
 PERPENDICULAR_DEG = 60.0  # "almost perpendicular": approach angle at least this [deg]
 APPROACH_WINDOW_S = 1.0  # the "early on" window for the approach angle [s]
 MOVING_MPS = 0.05  # samples slower than this have no meaningful course [m/s]
-SURGE_TOL_MPS = 0.05  # |mean surge over the last 5 s − u_r| for "settles at u_r" [m/s]
-BOUND_TOL = 1e-9  # relative slack when checking the input bounds
-MONOTONE_RTOL = 1e-6  # J1*_{k+1} > J1*_k (1 + rtol) + 1e-9 counts as an increase
 
 
 def approach_angle_deg(log: ClosedLoopLog) -> float:
@@ -43,15 +42,6 @@ def bound_violation(log: ClosedLoopLog) -> float:
     over = (U - ocp.ubu) / np.maximum(1.0, np.abs(ocp.ubu))
     under = (ocp.lbu - U) / np.maximum(1.0, np.abs(ocp.lbu))
     return float(max(0.0, np.max(over), np.max(under)))
-
-
-def increases(values: np.ndarray) -> tuple[int, float]:
-    """(number of increases, largest relative increase) of a sequence meant to decrease."""
-    v = values[np.isfinite(values)]
-    d = v[1:] - v[:-1]
-    bad = d > MONOTONE_RTOL * np.abs(v[:-1]) + 1e-9
-    rel = float(np.max(d[bad] / np.maximum(np.abs(v[:-1][bad]), 1e-12))) if bad.any() else 0.0
-    return int(bad.sum()), rel
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""The ``mompc`` command: solve, simulate, reproduce, compare, report.
+"""The ``mompc`` command: solve, simulate, theorem1, reproduce, compare, report.
 
 Bad input ends with one line ``error: <field>: <what is wrong>`` on stderr and exit code 2.
 """
@@ -119,6 +119,33 @@ def _names(field: str, value: str | None, known: Sequence[str]) -> list[str] | N
     return names
 
 
+def cmd_theorem1(args: argparse.Namespace) -> int:
+    """Theorem 1 at the scenario's initial state, for one backend or several (then with the ν spread)."""
+    from bench.theorem1 import cross_backend, format_case, format_spread
+    from problems.mompc import build_problem
+    from problems.scenario import load_scenario
+    from problems.validate import number
+    from solvers import SOLVERS, available_solvers
+
+    scenario = load_scenario(args.scenario)
+    names = available_solvers() if args.solver == "all" else _names("--solver", args.solver, list(SOLVERS))
+    if names and set(names) - set(available_solvers()):
+        raise ScenarioError("--solver", f"not available here: {', '.join(sorted(set(names) - set(available_solvers())))}")
+    epsilons = None if not args.epsilon else [number("--epsilon", e, nonneg=True) for e in args.epsilon]
+    options = {n: scenario.solver_options for n in names}
+    cases, spread = cross_backend(build_problem(scenario), names, epsilons, options)
+    if args.json:
+        for case in cases:
+            print(dumps(case))
+    else:
+        for case in cases:
+            print(format_case(case))
+        if len(names) > 1:
+            print("nu across backends:")
+            print(format_spread(spread))
+    return 0
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     from bench.backends import configurations
     from bench.compare import DEFAULT_SCENARIOS, HORIZONS, SCENARIO_DIR, run_compare
@@ -134,16 +161,17 @@ def cmd_compare(args: argparse.Namespace) -> int:
           f"on {', '.join(scenarios or DEFAULT_SCENARIOS)}", file=sys.stderr)
     results = run_compare(out, tuple(scenarios or DEFAULT_SCENARIOS), configs,
                           () if args.no_scaling else HORIZONS, steps)
-    return _report([results], out)
+    return _report([results], args.out)
 
 
-def _report(paths: Sequence[str | Path], out: Path) -> int:
+def _report(paths: Sequence[str | Path], out_value: str) -> int:
     from reports.comparison import load_results, write_report
 
     try:
         results = load_results(paths)
     except ValueError as exc:
         raise ScenarioError("RESULTS", str(exc)) from None
+    out = _output_dir(out_value, "index.html")
     summary = write_report(results, out)
     print(f"report: {out / 'index.html'} and {out / 'README.md'}", file=sys.stderr)
     print(dumps(summary, indent=2))
@@ -151,7 +179,7 @@ def _report(paths: Sequence[str | Path], out: Path) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    return _report(args.results, _output_dir(args.out, "index.html"))
+    return _report(args.results, args.out)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -167,6 +195,13 @@ def build_parser() -> argparse.ArgumentParser:
         else:
             p.add_argument("--out", required=True, help="output directory")
         p.set_defaults(fn=fn)
+    p = sub.add_parser("theorem1", help="Theorem 1 (WS/LO dual-weight equivalence) at the initial state")
+    p.add_argument("scenario", help="scenario file (TOML)")
+    p.add_argument("--solver", default="ipopt", help="a backend, a comma-separated list, or 'all'")
+    p.add_argument("--epsilon", type=float, action="append",
+                   help="ε of LO stage 2 (repeatable; default: 0 and one ε of each case of the proof)")
+    p.add_argument("--json", action="store_true", help="one JSON object per case")
+    p.set_defaults(fn=cmd_theorem1)
     p = sub.add_parser("reproduce", help="Section VI of the paper under both convention presets")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--solver", default="ipopt",
@@ -194,6 +229,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader of stdout went away (e.g. `| head`): nothing left to say
+        return 0
     except OSError as exc:  # an output file that could not be written after all
         print(f"error: --out: cannot write {exc.filename}: {exc.strerror}", file=sys.stderr)
         return 2

@@ -4,6 +4,9 @@ Writes, under DIR/results/ (formats in docs/formats.md):
   runs/<scenario>/<label>/   one closed loop per configuration (trajectory.csv, summary.json, ...)
   solves.csv                 the solve study (bench/studies.py)
   scaling.csv                warm closed-loop step time over the horizon N
+  theorem1.jsonl             Theorem 1 cases of every backend (at tol 1e-10 where it has a tol option)
+                             on the first WS scenario (bench/theorem1.py)
+  pareto.csv                 the Pareto front of the first WS scenario by IPOPT (bench/pareto.py)
   environment.json           machine, versions, commit, date
 and then the report (reports/comparison.py) into DIR.
 """
@@ -16,11 +19,13 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from bench.backends import Configuration, configurations
+from bench.backends import Configuration, configurations, reference, tight_options
 from bench.closed_loop import run_closed_loop, write_run
 from bench.environment import environment
-from bench.serialize import write_json
+from bench.pareto import pareto_study, write_pareto_csv
+from bench.serialize import dumps, write_json
 from bench.studies import SCALING_COLUMNS, SOLVE_COLUMNS, scaling_study, solve_study
+from bench.theorem1 import cross_backend
 from problems.mompc import build_problem
 from problems.scenario import load_scenario
 
@@ -45,7 +50,7 @@ def write_rows(path: Path, columns: tuple[str, ...], rows: list[dict]) -> None:
 
 def run_compare(out: Path, scenarios: tuple[str, ...] = DEFAULT_SCENARIOS,
                 configs: list[Configuration] | None = None, horizons: tuple[int, ...] = HORIZONS,
-                steps: int | None = None, progress: Callable[[str], None] = _log) -> Path:
+                steps: int | None = None, theorem: bool = True, progress: Callable[[str], None] = _log) -> Path:
     """Run the comparison into ``out/results`` and return that directory."""
     configs = configs or configurations()
     results = out / "results"
@@ -78,5 +83,15 @@ def run_compare(out: Path, scenarios: tuple[str, ...] = DEFAULT_SCENARIOS,
         if problem.scenario.formulation == "ws" and horizons:
             scaling += scaling_study(problem, configs, horizons, SCALING_STEPS, progress=progress)
             write_rows(results / "scaling.csv", SCALING_COLUMNS, scaling)
+    ws = next((n for n in scenarios if load_scenario(SCENARIO_DIR / f"{n}.toml").formulation == "ws"), None)
+    if ws is not None and theorem:
+        problem = build_problem(load_scenario(SCENARIO_DIR / f"{ws}.toml"))
+        names = list(dict.fromkeys(c.solver for c in configs))
+        progress(f"[{time.perf_counter() - start:5.0f} s] {ws}: Theorem 1 cases for {', '.join(names)}")
+        cases, _ = cross_backend(problem, names, options={n: tight_options(n) for n in names})
+        (results / "theorem1.jsonl").write_text("".join(dumps(c) + "\n" for c in cases))
+        progress(f"[{time.perf_counter() - start:5.0f} s] {ws}: Pareto front (ipopt)")
+        rows, _ = pareto_study(problem, reference())
+        write_pareto_csv(rows, results / "pareto.csv")
     progress(f"[{time.perf_counter() - start:5.0f} s] comparison done")
     return results

@@ -1,29 +1,33 @@
-"""Closed-loop quality metrics, computed in one place for every report."""
+"""Closed-loop quality metrics, computed in one place for every report.
+
+Everything is computed from the trajectory table (the rows of a ClosedLoopLog, or
+trajectory.csv read back) and the run's settings (run.json), so that a report that
+reads only result files gets the same numbers as the run itself: :func:`summarize`
+(a log) and :func:`metrics_from_files` (a run directory) both go through
+:func:`metrics_from_table`. Definitions and thresholds: docs/validation.md.
+"""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+import json
+from pathlib import Path as FsPath
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
+import pandas as pd
 
 if TYPE_CHECKING:
     from bench.closed_loop import ClosedLoopLog
 
-
-def path_errors(log: "ClosedLoopLog") -> np.ndarray:
-    """‖(x, y) − p(s)‖ at every logged time (NaN where the state is not finite)."""
-    errors = []
-    for r in log.rows:
-        xy = np.array([r["x"], r["y"]])
-        finite = np.isfinite(r["s"]) and np.all(np.isfinite(xy))
-        errors.append(float(np.linalg.norm(xy - log.problem.path_point(r["s"]))) if finite else np.nan)
-    return np.array(errors)
+CONVERGED_M = 0.05  # path error below which the vehicle counts as on the path [m]
+SURGE_TOL_MPS = 0.05  # |u − u_r| below which the surge counts as settled [m/s]
+BOUND_TOL = 1e-9  # input-bound violation (relative to max(1, |bound|)) still counted as within bounds
+MONOTONE_RTOL = 1e-6  # J1*_{k+1} > J1*_k (1 + rtol) + 1e-9 counts as an increase
 
 
-def convergence_time(log: "ClosedLoopLog", threshold: float) -> float | None:
-    """First time after which the path error stays below ``threshold`` (None: never)."""
-    err = path_errors(log)
-    t = log.column("t")
+# -- arrays ---------------------------------------------------------------------------
+def settling_time(t: np.ndarray, err: np.ndarray, threshold: float) -> float | None:
+    """First time after which ``err`` stays below ``threshold`` (NaN counts as above; None: never)."""
     above = np.nonzero(~(err < threshold))[0]
     if above.size == 0:
         return float(t[0])
@@ -32,10 +36,179 @@ def convergence_time(log: "ClosedLoopLog", threshold: float) -> float | None:
     return float(t[above[-1] + 1])
 
 
+def trapezoid(t: np.ndarray, values: np.ndarray) -> float:
+    """∫ values dt by the trapezoidal rule."""
+    return float(np.sum(0.5 * (values[1:] + values[:-1]) * np.diff(t)))
+
+
+def increases(values: np.ndarray) -> tuple[int, float]:
+    """(number of increases, largest relative increase) of a sequence meant to decrease."""
+    v = values[np.isfinite(values)]
+    d = v[1:] - v[:-1]
+    bad = d > MONOTONE_RTOL * np.abs(v[:-1]) + 1e-9
+    rel = float(np.max(d[bad] / np.maximum(np.abs(v[:-1][bad]), 1e-12))) if bad.any() else 0.0
+    return int(bad.sum()), rel
+
+
+def _stat(values: np.ndarray, fn) -> float | None:
+    values = values[np.isfinite(values)]
+    return float(fn(values)) if values.size else None
+
+
+def _finite(x) -> float | None:
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+# -- tables ---------------------------------------------------------------------------
+def _col(df: pd.DataFrame, name: str) -> np.ndarray:
+    if name not in df:
+        return np.full(len(df), np.nan)
+    return pd.to_numeric(df[name], errors="coerce").to_numpy(dtype=float)
+
+
+def _success(df: pd.DataFrame) -> np.ndarray:
+    """The success column as booleans: True/False from a log, "True"/"False" from a CSV."""
+    return df["success"].map(lambda v: v is True or v is np.True_ or str(v) == "True").to_numpy(dtype=bool)
+
+
+def path_point_function(path_spec: dict) -> Callable[[float], np.ndarray]:
+    """p(s) of a run.json ``path`` entry."""
+    from problems.paths import make_path, path_function  # only needed when reading result files
+
+    fun = path_function(make_path(dict(path_spec)))
+    return lambda s: np.asarray(fun(s)[0]).ravel()
+
+
+def path_error_column(df: pd.DataFrame, path_point: Callable[[float], np.ndarray]) -> np.ndarray:
+    """‖(x, y) − p(s)‖ per row [m] (NaN where the state is not finite)."""
+    x, y, s = _col(df, "x"), _col(df, "y"), _col(df, "s")
+    err = np.full(len(df), np.nan)
+    for k in np.nonzero(np.isfinite(x) & np.isfinite(y) & np.isfinite(s))[0]:
+        err[k] = float(np.linalg.norm(np.array([x[k], y[k]]) - path_point(s[k])))
+    return err
+
+
+def metrics_from_table(df: pd.DataFrame, run_meta: dict, path_point: Callable[[float], np.ndarray] | None = None) -> dict:
+    """All closed-loop metrics from a trajectory table and the run's settings.
+
+    ``run_meta`` needs ``u_ref``, ``force_max``, ``vs_min``, ``vs_max`` (bounds of the ``vs``
+    column), ``switches.path_dynamics`` and, unless ``path_point`` is given, ``path``.
+    Row k holds the state at t_k and the input applied on [t_k, t_k+1); the last row is a
+    state only.
+    """
+    path_point = path_point or path_point_function(run_meta["path"])
+    t = _col(df, "t")
+    err = path_error_column(df, path_point)
+    applied = slice(0, len(df) - 1)
+    dt = np.diff(t)
+    success = _success(df)[applied]
+    forces = np.column_stack([_col(df, c)[applied] for c in ("Fu", "Fv", "Fr")])
+    second = run_meta.get("switches", {}).get("path_dynamics") == "second-order"
+    # The path speed: the input v_s under (10), the state ṡ under (39).
+    speed = _col(df, "sdot") if second else _col(df, "vs")[applied]
+    times = _col(df, "solve_time_s")[applied]
+    u = _col(df, "u")
+    u_ref = float(run_meta["u_ref"])
+    second_half = t >= t[-1] / 2
+
+    # Inputs against their bounds, relative to max(1, |bound|), as bench.claims does.
+    fmax = np.asarray(run_meta["force_max"], dtype=float)
+    U = np.column_stack([forces, _col(df, "vs")[applied]])
+    ub = np.concatenate([fmax, [float(run_meta["vs_max"])]])
+    lb = np.concatenate([-fmax, [float(run_meta["vs_min"])]])
+    over = np.maximum((U - ub) / np.maximum(1.0, np.abs(ub)), (lb - U) / np.maximum(1.0, np.abs(lb)))
+    violation = _stat(over.ravel(), lambda v: max(0.0, np.max(v)))
+
+    t_conv = settling_time(t, err, CONVERGED_M)
+    after = t >= t_conv if t_conv is not None else np.zeros(len(t), dtype=bool)
+    surge_err = u - u_ref
+    J1, J2, J1s = (_col(df, c)[applied] for c in ("J1", "J2", "J1_star"))
+    iters = _col(df, "iterations")[applied]
+    n_inc, worst_inc = increases(J1s) if np.isfinite(J1s).any() else (None, None)
+    k_max = int(np.nanargmax(J2)) if np.isfinite(J2).any() else None
+
+    def last(v: np.ndarray) -> float | None:
+        return _finite(v[-1]) if v.size else None
+
+    def first(v: np.ndarray) -> float | None:
+        return _finite(v[0]) if v.size else None
+
+    return {
+        # The summary.json fields of docs/formats.md (unchanged).
+        "steps": int(len(df) - 1),
+        "failed_steps": int(np.sum(~success)),
+        "final_path_error": float(err[-1]),
+        "rms_path_error_second_half": float(np.sqrt(np.mean(err[second_half] ** 2))),
+        "mean_surge_last_5s": float(np.mean(u[t >= t[-1] - 5.0])),
+        "max_abs_force": _stat(np.abs(forces).ravel(), np.max),
+        "min_vs": _stat(speed, np.min),
+        "median_solve_time_s": _stat(times, np.median),
+        "p95_solve_time_s": _stat(times, lambda v: np.percentile(v, 95)),
+        "max_solve_time_s": _stat(times, np.max),
+        # Convergence and quality (docs/validation.md).
+        "converged_threshold_m": CONVERGED_M,
+        "convergence_time_s": t_conv,
+        "integrated_path_error": _finite(trapezoid(t, err)),
+        "rms_path_error_after_transient": _finite(np.sqrt(np.mean(err[after] ** 2))) if after.any() else None,
+        "max_path_error_after_transient": _finite(np.max(err[after])) if after.any() else None,
+        "surge_tol_mps": SURGE_TOL_MPS,
+        "surge_settling_time_s": settling_time(t, np.abs(surge_err), SURGE_TOL_MPS),
+        "rms_surge_error_after_transient": _finite(np.sqrt(np.mean(surge_err[after] ** 2))) if after.any() else None,
+        "max_abs_surge_error_after_transient": _finite(np.max(np.abs(surge_err[after]))) if after.any() else None,
+        "control_effort": _finite(np.nansum(np.sum(forces ** 2, axis=1) * dt)),
+        "max_constraint_violation": violation,
+        "inputs_within_bounds": bool(violation is not None and violation <= BOUND_TOL),
+        "failed_fraction": float(np.mean(~success)) if success.size else None,
+        "J1_first": first(J1), "J1_final": last(J1),
+        "J2_first": first(J2), "J2_final": last(J2),
+        "J2_max": _finite(J2[k_max]) if k_max is not None else None,
+        "J2_max_time_s": float(t[k_max]) if k_max is not None else None,
+        "J1_star_first": first(J1s), "J1_star_final": last(J1s),
+        "J1_star_increases": n_inc, "J1_star_largest_increase": worst_inc,
+        "mean_solve_time_s": _stat(times, np.mean),
+        "total_solve_time_s": _stat(times, np.sum),
+        "mean_iterations": _stat(iters, np.mean),
+        "max_iterations": _stat(iters, np.max),
+    }
+
+
+def read_run(run_dir: str | FsPath) -> tuple[pd.DataFrame, dict]:
+    """trajectory.csv and run.json of a run directory."""
+    run_dir = FsPath(run_dir)
+    return pd.read_csv(run_dir / "trajectory.csv"), json.loads((run_dir / "run.json").read_text())
+
+
+def metrics_from_files(run_dir: str | FsPath) -> dict:
+    """The metrics of a run from its result files alone."""
+    return metrics_from_table(*read_run(run_dir))
+
+
+# -- logs -----------------------------------------------------------------------------
+def _meta(log: "ClosedLoopLog") -> dict:
+    """The run.json settings the metrics need, from the log's problem."""
+    sc, ocp = log.problem.scenario, log.problem.ocp
+    return {"u_ref": sc.u_ref, "force_max": list(sc.force_max), "vs_min": float(ocp.lbu[3]),
+            "vs_max": float(ocp.ubu[3]), "switches": {"path_dynamics": sc.conventions.path_dynamics}}
+
+
+def _table(log: "ClosedLoopLog") -> pd.DataFrame:
+    return pd.DataFrame([{k: np.nan if v is None else v for k, v in r.items()} for r in log.rows])
+
+
+def path_errors(log: "ClosedLoopLog") -> np.ndarray:
+    """‖(x, y) − p(s)‖ at every logged time (NaN where the state is not finite)."""
+    return path_error_column(_table(log), log.problem.path_point)
+
+
+def convergence_time(log: "ClosedLoopLog", threshold: float) -> float | None:
+    """First time after which the path error stays below ``threshold`` (None: never)."""
+    return settling_time(log.column("t"), path_errors(log), threshold)
+
+
 def integrated_path_error(log: "ClosedLoopLog") -> float:
     """∫ ‖(x, y) − p(s)‖ dt over the run [m·s] (trapezoidal rule)."""
-    err, t = path_errors(log), log.column("t")
-    return float(np.sum(0.5 * (err[1:] + err[:-1]) * np.diff(t)))
+    return trapezoid(log.column("t"), path_errors(log))
 
 
 def mean_surge_last(log: "ClosedLoopLog", seconds: float = 5.0) -> float:
@@ -45,30 +218,5 @@ def mean_surge_last(log: "ClosedLoopLog", seconds: float = 5.0) -> float:
 
 
 def summarize(log: "ClosedLoopLog") -> dict:
-    """The summary.json fields (docs/formats.md)."""
-    t = log.column("t")
-    err = path_errors(log)
-    applied = log.rows[:-1]
-    forces = np.array([[r["Fu"], r["Fv"], r["Fr"]] for r in applied], dtype=float).reshape(-1, 3)
-    # The path speed: the input v_s under (10), the state ṡ under (39).
-    second = log.problem.scenario.conventions.path_dynamics == "second-order"
-    vs = log.column("sdot") if second else log.column("vs")[:-1]
-    times = log.column("solve_time_s")[:-1]
-    second_half = t >= t[-1] / 2
-
-    def stat(values: np.ndarray, fn) -> float | None:
-        values = values[np.isfinite(values)]
-        return float(fn(values)) if values.size else None
-
-    return {
-        "steps": len(applied),
-        "failed_steps": int(sum(not r["success"] for r in applied)),
-        "final_path_error": float(err[-1]),
-        "rms_path_error_second_half": float(np.sqrt(np.mean(err[second_half] ** 2))),
-        "mean_surge_last_5s": mean_surge_last(log, 5.0),
-        "max_abs_force": stat(np.abs(forces).ravel(), np.max),
-        "min_vs": stat(vs, np.min),
-        "median_solve_time_s": stat(times, np.median),
-        "p95_solve_time_s": stat(times, lambda v: np.percentile(v, 95)),
-        "max_solve_time_s": stat(times, np.max),
-    }
+    """The summary.json fields (docs/formats.md; the added ones in docs/validation.md)."""
+    return metrics_from_table(_table(log), _meta(log), log.problem.path_point)

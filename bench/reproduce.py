@@ -7,7 +7,8 @@ Runs (each written to ``OUT/runs/<label>/`` as soon as it finishes):
   the paper preset with the feed-forward input reference (the one switch that sets the
   surge), and LO for larger ε (the trade-off between monotone J1* and the speed assignment).
 Then the claims table (``claims.csv``), the experiments table (``experiments.csv``), the
-figures and ``REPRODUCTION.md`` (see reports/reproduction.py).
+Pareto front of Remark 2 (``pareto.csv``), the figures and ``REPRODUCTION.md`` (see
+reports/reproduction.py).
 
 With several solvers, the first runs everything above; each other one runs the claims'
 runs (WS for every β, LO at the default ε, under each preset) into
@@ -22,9 +23,10 @@ import time
 from dataclasses import replace
 from pathlib import Path as FsPath
 
-from bench.claims import CONVERGED_M, increases, lo_claims, ws_claims
+from bench.claims import lo_claims, ws_claims
 from bench.closed_loop import ClosedLoopLog, run_closed_loop, stderr_progress, write_run
-from bench.metrics import convergence_time, mean_surge_last
+from bench.metrics import CONVERGED_M, convergence_time, increases, mean_surge_last
+from bench.pareto import pareto_study, write_pareto_csv
 from problems.mompc import build_problem
 from problems.scenario import DEFAULT_EPSILON_REL, Scenario, parse_scenario
 from solvers import make_solver
@@ -110,6 +112,11 @@ def reproduce(out: str | FsPath, solver_names: tuple[str, ...] = ("ipopt",), dur
             claims += claim_rows(ws_claims(logs, conv), name)
             claims += claim_rows(lo_claims(run(f"lo-{conv}", paper_scenario("lo", conv, duration), name, into), conv), name)
             _write_csv(out / "claims.csv", claims)
+
+    # Remark 2: the LO ε-sweep and the WS α-sweep on one Pareto front (paper preset, initial state).
+    print(f"[{time.perf_counter() - started:5.1f} s] Pareto front", file=sys.stderr, flush=True)
+    rows, _ = pareto_study(build_problem(paper_scenario("ws", "paper", duration)), make_solver(solver_name))
+    write_pareto_csv(rows, out / "pareto.csv")
 
     from reports.reproduction import write_reproduction_report
 

@@ -28,6 +28,7 @@ from typing import Any, Sequence
 import numpy as np
 import pandas as pd
 
+from reports.pareto import plot_pareto
 from reports.figures import (
     Run, load_run, plot_inputs_overlay, plot_paths, plot_scaling, plot_solve_times, plot_surge, plot_values_overlay,
 )
@@ -58,7 +59,7 @@ class Results:
     scaling: pd.DataFrame | None = None
     benchmarks: pd.DataFrame | None = None
     theorem1: pd.DataFrame | None = None
-    pareto: pd.DataFrame | None = None
+    pareto: list[Path] = field(default_factory=list)
     environment: dict | None = None
 
 
@@ -109,7 +110,8 @@ def _add_file(res: Results, file: Path, explicit: bool) -> None:
     elif name == "environment.json":
         res.environment = _read_json(file)
     elif name == "pareto.csv":
-        res.pareto = _concat(res.pareto, _read_table(file, ("J1", "J2")))
+        _read_table(file, ("trace", "epsilon", "alpha", "J1", "J2", "success"))
+        res.pareto.append(file)
     elif name.endswith(".jsonl") and name.startswith("theorem1"):
         lines = [ln for ln in file.read_text().splitlines() if ln.strip()]
         try:
@@ -147,8 +149,9 @@ def load_results(paths: Sequence[str | Path]) -> Results:
         for f in sorted(p.rglob("*")):
             if f.is_file() and f.parent not in run_dirs:
                 _add_file(res, f, explicit=False)
-    if not (res.runs or res.solves is not None or res.scaling is not None or res.benchmarks is not None):
-        raise ValueError("no result files found (closed-loop runs, solves.csv, scaling.csv or benchmark JSON)")
+    if not (res.runs or res.pareto or any(x is not None for x in (res.solves, res.scaling, res.benchmarks, res.theorem1))):
+        raise ValueError("no result files found (closed-loop runs, solves.csv, scaling.csv, benchmark JSON, "
+                         "theorem1*.jsonl, pareto.csv)")
     return res
 
 
@@ -215,6 +218,24 @@ def solve_table(res: Results) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def theorem1_table(cases: pd.DataFrame) -> pd.DataFrame:
+    """The Theorem 1 cases (theorem1*.jsonl, docs/validation.md), one row each."""
+    def gap(d: Any) -> Any:
+        return d.get("rel_dU") if isinstance(d, dict) else None
+
+    def case(c: pd.Series) -> str:
+        if c.get("cq_fails"):
+            return "ε = 0 (no CQ)"
+        return {True: "1 (active)", False: "2 (inactive)"}.get(c.get("active"), "—")
+
+    return pd.DataFrame({
+        "scenario": cases.get("scenario"), "solver": cases.get("backend"), "epsilon": cases.get("epsilon"),
+        "case": [case(c) for _, c in cases.iterrows()], "nu": cases.get("nu"), "alpha": cases.get("alpha"),
+        "kkt_ws_at_lo": cases.get("kkt_ws_at_lo"), "warm_dU": [gap(d) for d in cases.get("warm", [None] * len(cases))],
+        "cold_dU": [gap(d) for d in cases.get("cold", [None] * len(cases))], "all_success": cases.get("all_success"),
+    })
+
+
 def headline_table(closed: pd.DataFrame) -> pd.DataFrame:
     """Per solver, on every scenario it ran: success, shifted geometric mean, speed-up, RMS error."""
     if closed.empty:
@@ -235,6 +256,8 @@ COLUMN_TITLES = {
     "speedup_vs_ipopt": "speed-up vs ipopt (median)", "median_abs_gap": "|objective gap| median",
     "max_abs_gap": "|objective gap| max", "max_kkt": "KKT residual max", "agree_rate": "agrees",
     "horizon": "N", "median_step_s": "median [ms]", "p95_step_s": "p95 [ms]", "slope": "slope",
+    "epsilon": "ε", "case": "case", "nu": "ν", "alpha": "α", "kkt_ws_at_lo": "KKT of WS at LO",
+    "warm_dU": "warm ΔU", "cold_dU": "cold ΔU", "all_success": "all solves ok",
 }
 
 
@@ -252,7 +275,10 @@ def format_cell(column: str, value: Any) -> str:
         return str(int(value))
     if isinstance(value, (float, np.floating)):
         v = float(value)
-        if column in ("max_abs_gap", "median_abs_gap", "max_kkt", "max_constraint_violation") or (v != 0 and abs(v) < 1e-3):
+        if column in ("nu", "alpha"):
+            return f"{v:.6g}"
+        if column in ("max_abs_gap", "median_abs_gap", "max_kkt", "max_constraint_violation", "kkt_ws_at_lo",
+                      "warm_dU", "cold_dU") or (v != 0 and abs(v) < 1e-3):
             return f"{v:.2e}"
         return f"{v:.3g}" if abs(v) < 1e4 else f"{v:.3e}"
     return str(value)
@@ -419,14 +445,15 @@ def write_report(res: Results, out: str | Path, title: str = "mompc-bench: solve
 
     if res.theorem1 is not None and not res.theorem1.empty:
         doc.heading("Theorem 1: WS/LO dual-weight equivalence")
-        doc.table(res.theorem1)
-    if res.pareto is not None and not res.pareto.empty:
-        from reports.pareto import plot_pareto  # noqa: PLC0415 - only when a Pareto result exists
-
-        png = figs / "pareto.png"
-        plot_pareto(res.pareto, png)
+        doc.para("At the scenario's initial state: LO stage 1, stage 2 with δ = J1* + ε, α = ν/(1+ν); 'KKT of WS at "
+                 "LO' is the WS KKT residual at the LO solution computed from the problem; 'warm/cold ΔU' are "
+                 "‖U_WS − U_LO‖/‖U_LO‖ of WS started at the LO point and from the nominal start. ε = 0 is the case "
+                 "where no constraint qualification holds.", note=True)
+        doc.table(theorem1_table(res.theorem1))
+    for i, csv_file in enumerate(res.pareto):
+        png = plot_pareto(csv_file, figs / f"pareto_{i}.png")
         doc.heading("Pareto front (Remark 2)")
-        doc.figure(png, "The LO ε-sweep (through ν, α = ν/(1+ν)) and the WS α-sweep in the (J1, J2) plane")
+        doc.figure(Path(png), "The LO ε-sweep (through ν, α = ν/(1+ν)) and the WS α-sweep in the (J1, J2) plane")
 
     _environment(doc, res.environment)
     page = ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"

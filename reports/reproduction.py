@@ -1,6 +1,6 @@
 """REPRODUCTION.md and the Section VI figures, from the files ``mompc reproduce`` wrote.
 
-Reads only result files: ``claims.csv``, ``experiments.csv`` and ``runs/<label>/``.
+Reads only result files: ``claims.csv``, ``experiments.csv``, ``pareto.csv`` and ``runs/<label>/``.
 """
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from reports.pareto import plot_pareto
 from reports.figures import load_run, plot_inputs, plot_paths, plot_solve_times, plot_surge, plot_value_functions
 
 BETA_LABELS = ("beta0.1", "beta1", "beta10")
@@ -45,6 +46,10 @@ def _figures(out: Path) -> list[tuple[str, str]]:
     runs = [load_run(p.parent) for p in sorted((out / "runs").glob("*/run.json"))]
     plot_solve_times(runs, fig_dir / "solve_times.png", "Solve time per closed-loop step")
     made.append(("Solve time per closed-loop step", "figures/solve_times.png"))
+    if (out / "pareto.csv").is_file():
+        plot_pareto(out / "pareto.csv", fig_dir / "pareto.png")
+        made.append(("Remark 2: the LO ε-sweep and the WS α-sweep on one Pareto front (paper preset, t = 0)",
+                     "figures/pareto.png"))
     return made
 
 

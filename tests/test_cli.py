@@ -4,6 +4,7 @@ import csv
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -81,6 +82,11 @@ def test_bad_scenarios_give_one_line_and_exit_2(tmp_path, capsys, text, expected
     (["reproduce", "--out", "{tmp}/r", "--duration", "inf"], "error: --duration: must be finite"),
     (["reproduce", "--out", "{tmp}/r", "--duration", "1e7"], "error: --duration: gives"),
     (["simulate", "{base}", "--out", "{tmp}/blocked"], "error: --out: cannot write"),
+    (["theorem1", "{base}", "--epsilon", "-1"], "error: --epsilon: must be >= 0"),
+    (["theorem1", "{base}", "--solver", "snopt"], "error: --solver: unknown name(s) snopt"),
+    (["compare", "--out", "{tmp}/r", "--scenarios", "nowhere"], "error: --scenarios: unknown name(s) nowhere"),
+    (["compare", "--out", "{tmp}/r", "--steps", "0"], "error: --steps: "),
+    (["report", "{tmp}/none", "--out", "{tmp}/r"], "error: RESULTS: "),
 ])
 def test_bad_command_lines(tmp_path, capsys, argv, expected):
     base = _write(tmp_path, BASE)
@@ -153,3 +159,16 @@ def test_simulate_writes_the_documented_files(tmp_path, capsys):
                             "min_vs", "median_solve_time_s", "p95_solve_time_s", "max_solve_time_s"}
     assert json.loads((out_dir / "run.json").read_text())["formulation"] == "ws"
     assert (out_dir / "path.csv").read_text().startswith("s,x,y\n")
+
+
+def test_theorem1_json_one_object_per_case(capsys):
+    scenario = str(Path(__file__).resolve().parent.parent / "scenarios" / "paper-ws.toml")
+    assert main(["theorem1", scenario, "--epsilon", "10", "--epsilon", "1e6", "--json"]) == 0
+    cases = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [c["epsilon"] for c in cases] == [10.0, 1e6]
+    active, inactive = cases
+    assert active["active"] and active["nu"] > 0 and active["alpha"] == pytest.approx(active["nu"] / (1 + active["nu"]))
+    assert not inactive["active"] and abs(inactive["nu"]) < 1e-6
+    for c in cases:
+        assert c["backend"] == "ipopt" and c["all_success"]
+        assert c["kkt_ws_at_lo"] < 1e-4 and c["warm"]["rel_dU"] < 1e-4

@@ -6,7 +6,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from bench.claims import increases
+from bench.metrics import increases
 from bench.metrics import convergence_time, integrated_path_error
 from bench.cli import main
 from bench.closed_loop import ClosedLoopLog, run_closed_loop
@@ -105,7 +105,7 @@ def test_reproduce_writes_claims_figures_and_report(tmp_path):
     assert len(claims) == 1 + 2 * 10
     assert claims[0] == "solver,claim,conventions,measured,criterion,holds"
     report = (out / "REPRODUCTION.md").read_text()
-    assert report.count("![") == 15
+    assert report.count("![") == 16
     for line in report.splitlines():
         if line.startswith("!["):
             assert (out / line.split("](")[1].rstrip(")")).stat().st_size > 5000
