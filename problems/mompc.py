@@ -97,6 +97,10 @@ class MOMPCProblem:
         xi = np.asarray(xi, dtype=float)
         return xi.copy() if second_order(self.scenario) else np.concatenate([xi, [vs_prev]])
 
+    def plant_trajectory(self, Z: np.ndarray) -> np.ndarray:
+        """The plant states ξ_0 … ξ_N, rows, of OCP states Z (N+1, nx): here ξ is the head of z."""
+        return np.asarray(Z)[:, : state_size(self.scenario)]
+
     def logistic_alpha(self, xi: np.ndarray) -> float:
         """α(Er) = 1/(1 + exp(−β Er)) of (15), Er = ‖η − η_p(s)‖²_K with the heading error wrapped."""
         if self.scenario.alpha is not None:
@@ -131,6 +135,10 @@ class MOMPCProblem:
 
 def build_problem(scenario: Scenario) -> MOMPCProblem:
     """Compile a scenario into its OCP (one call per scenario; reuse the result)."""
+    if scenario.coordinates == "error":
+        from problems.error_dynamics import build_error_problem  # Section V; imports this module
+
+        return build_error_problem(scenario)
     conv = scenario.conventions
     N, dt, path, W = scenario.horizon, scenario.dt, scenario.path, scenario.weights
     second = second_order(scenario)
@@ -217,6 +225,14 @@ def build_problem(scenario: Scenario) -> MOMPCProblem:
         lbx=lbx, ubx=ubx, np_stage=2, state_names=names[0], input_names=names[1],
     )
 
+    return MOMPCProblem(scenario, ocp, *build_problem_parts(scenario))
+
+
+def build_problem_parts(scenario: Scenario) -> tuple[ca.Function, ca.Function, ca.Function, ca.Function]:
+    """The problem-side maps besides the OCP: ṡ_r(s), the speed reference, the path, Er of (15)."""
+    N, dt, path = scenario.horizon, scenario.dt, scenario.path
+    s_sym = ca.SX.sym("s")
+    sdot_r = ca.Function("sdot_r", [s_sym], [speed_rate(path, s_sym, scenario.u_ref)])
     xi_sym = ca.SX.sym("xi", NREF)
     eta_err = _state_error(xi_sym, path_reference(path, xi_sym[6], 0))[:3]
     er = ca.Function("Er", [xi_sym], [ca.dot(np.asarray(scenario.K) * eta_err, eta_err)])
@@ -227,4 +243,4 @@ def build_problem(scenario: Scenario) -> MOMPCProblem:
         if k < N:
             s_nodes.append(s_nodes[-1] + dt * rates[-1])
     speed_reference = ca.Function("speed_reference", [s_nodes[0]], [ca.vertcat(*s_nodes), ca.vertcat(*rates)])
-    return MOMPCProblem(scenario, ocp, sdot_r, speed_reference, path_function(path), er)
+    return sdot_r, speed_reference, path_function(path), er

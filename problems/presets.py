@@ -86,3 +86,13 @@ SWITCH_CHOICES: dict[str, tuple[str, ...]] = {
 FORCE_MAX = (500.0, 500.0, 500.0)  # Section VI: F_u,max = F_v,max = 500 N, F_r,max = 500 N·m
 # Bound on the path acceleration s̈ under (39); not in the paper: a choice, overridable.
 SDDOT_MAX = 2.0
+
+# Section V (the convergent formulations): keys of docs/section5.md.
+COORDINATES = ("plant", "error")  # the OCP state: ξ itself, or the error coordinates (33)-(34)
+# Π̃ = {ξ̃ = 0}, {ξ̃ = 0, ṡ = 0} (on the manifold at rest), a box around 0, or no terminal constraint
+TERMINAL_SETS = ("origin", "rest", "box", "none")
+ALPHA_RULES = ("logistic", "subproblem")  # WS weight: (15) alone, or the α-subproblem (28) around it
+EPSILON_RULES = ("fixed", "theorem3")  # LO ε: (20) as given, or Theorem 3's rule
+# Q_ε = q_eps · Q1 on the error state (Theorem 3 needs Q1 > Q_ε > 0); a choice, overridable.
+Q_EPS = 0.1
+ERROR_STATE_NAMES = ("x_err", "y_err", "psi_err", "u_err", "v_err", "r_err", "s", "sdot")

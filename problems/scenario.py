@@ -14,7 +14,12 @@ from typing import Any
 from problems.errors import ScenarioError
 from problems.paths import Path, make_path
 from problems.presets import (
+    ALPHA_RULES,
     CONVENTION_PRESETS,
+    COORDINATES,
+    EPSILON_RULES,
+    Q_EPS,
+    TERMINAL_SETS,
     DEFAULT_WEIGHTS,
     FORCE_MAX,
     SDDOT_MAX,
@@ -32,9 +37,12 @@ DEFAULT_EPSILON_REL = 0.01
 MAX_HORIZON = 1_000
 MAX_STEPS = 1_000_000  # closed-loop steps, round(duration / dt)
 SECTIONS = ("vehicle", "path", "mpc", "bounds", "initial", "sim", "solver")
+# Section V keys (docs/section5.md); all but the first only with coordinates = "error".
+SECTION5_KEYS = ("coordinates", "terminal", "terminal_box", "alpha_rule", "epsilon_rule", "q_eps")
 MPC_KEYS = (
     "horizon", "dt", "formulation", "conventions", *SWITCH_CHOICES, "weights",
     "Q1", "Q2", "P1", "P2", "R1", "R2", "beta", "K", "alpha", "epsilon", "epsilon_rel", "u_ref",
+    *SECTION5_KEYS,
 )
 
 
@@ -65,6 +73,13 @@ class Scenario:
     u_ref: float = 1.0
     solver_options: dict[str, Any] = field(default_factory=dict)
     name: str = "scenario"
+    # Section V (docs/section5.md); the defaults are the plain problem (11).
+    coordinates: str = "plant"  # "plant" | "error": the error coordinates (33)-(34), (25)
+    terminal: str = "none"  # Π̃ of (27)/(30): "origin" {0}, "rest" {0, ṡ = 0}, "box", or "none"
+    terminal_box: tuple[float, ...] | None = None  # half-widths on (x̃, ỹ, ψ̃, ũ, ṽ, r̃) for "box"
+    alpha_rule: str = "logistic"  # WS: (15), or the α-subproblem (28)
+    epsilon_rule: str = "fixed"  # LO: ε of (20), or Theorem 3's rule
+    q_eps: float = Q_EPS  # Q_ε = q_eps · Q1 (Theorem 3)
 
     @property
     def steps(self) -> int:
@@ -110,6 +125,12 @@ def parse_scenario(data: dict, name: str = "scenario") -> Scenario:
     conventions_name = choice("mpc.conventions", mpc.get("conventions", "paper"), tuple(CONVENTION_PRESETS))
     conventions = CONVENTION_PRESETS[conventions_name]
     switches = {k: choice(f"mpc.{k}", mpc[k], v) for k, v in SWITCH_CHOICES.items() if k in mpc}
+    section5 = _section5(mpc, formulation)
+    if section5.get("coordinates") == "error":
+        # The error control (35) needs s̈, hence the path dynamics (39).
+        if switches.get("path_dynamics", "second-order") != "second-order":
+            raise ScenarioError("mpc.path_dynamics", 'must be "second-order" with mpc.coordinates = "error"')
+        switches["path_dynamics"] = "second-order"
 
     weights_name = choice("mpc.weights", mpc.get("weights", DEFAULT_WEIGHTS[formulation]), tuple(WEIGHT_PRESETS))
     weights = WEIGHT_PRESETS[weights_name]
@@ -154,6 +175,9 @@ def parse_scenario(data: dict, name: str = "scenario") -> Scenario:
     if not vs_min <= initial_sdot <= vs_max and conventions.path_dynamics == "second-order":
         raise ScenarioError("initial.sdot", f"{initial_sdot:g} lies outside [bounds.vs_min, bounds.vs_max]")
 
+    if section5.get("coordinates") == "error" and conventions.stage_range != "0..N-1":
+        raise ScenarioError("mpc.stage_range", 'must be "0..N-1" with mpc.coordinates = "error" (the sums of (25))')
+
     sim = _table(data, "sim", ("duration",))
     duration = number("sim.duration", sim.get("duration", 20.0), positive=True)
     if not duration / dt <= MAX_STEPS:
@@ -170,8 +194,39 @@ def parse_scenario(data: dict, name: str = "scenario") -> Scenario:
         K=vector("mpc.K", mpc.get("K", [1.0, 1.0, 1.0]), 3, nonneg=True),
         alpha=alpha, epsilon=epsilon, epsilon_rel=epsilon_rel,
         u_ref=number("mpc.u_ref", mpc.get("u_ref", 1.0), positive=True),
-        solver_options=solver_options, name=name,
+        solver_options=solver_options, name=name, **section5,
     )
+
+
+def _section5(mpc: dict, formulation: str) -> dict[str, Any]:
+    """The Section V keys (docs/section5.md): only with coordinates = "error", defaults per formulation."""
+    coordinates = choice("mpc.coordinates", mpc.get("coordinates", "plant"), COORDINATES)
+    if coordinates != "error":
+        for key in SECTION5_KEYS[1:]:
+            if key in mpc:
+                raise ScenarioError(f"mpc.{key}", 'only for mpc.coordinates = "error"')
+        return {}
+    for key, only in (("alpha_rule", "ws"), ("epsilon_rule", "lo"), ("q_eps", "lo")):
+        if key in mpc and formulation != only:
+            raise ScenarioError(f"mpc.{key}", f"only for mpc.formulation = {only!r}")
+    terminal = choice("mpc.terminal", mpc.get("terminal", "origin"), TERMINAL_SETS)
+    box = None
+    if terminal == "box":
+        if "terminal_box" not in mpc:
+            raise ScenarioError("mpc.terminal_box", 'required with mpc.terminal = "box" (6 numbers)')
+        box = vector("mpc.terminal_box", mpc["terminal_box"], 6, nonneg=True)
+    elif "terminal_box" in mpc:
+        raise ScenarioError("mpc.terminal_box", 'only for mpc.terminal = "box"')
+    out: dict[str, Any] = {"coordinates": coordinates, "terminal": terminal, "terminal_box": box}
+    if formulation == "ws":
+        out["alpha_rule"] = choice("mpc.alpha_rule", mpc.get("alpha_rule", "subproblem"), ALPHA_RULES)
+    else:
+        out["epsilon_rule"] = choice("mpc.epsilon_rule", mpc.get("epsilon_rule", "theorem3"), EPSILON_RULES)
+        q_eps = number("mpc.q_eps", mpc.get("q_eps", Q_EPS))
+        if not 0.0 < q_eps < 1.0:
+            raise ScenarioError("mpc.q_eps", f"must lie in (0, 1) (Q1 > Q_eps > 0), got {q_eps:g}")
+        out["q_eps"] = q_eps
+    return out
 
 
 def load_scenario(filename: str | FsPath) -> Scenario:
