@@ -45,7 +45,7 @@ def cmd_solve(args: argparse.Namespace) -> int:
         "formulation": scenario.formulation, "conventions": scenario.conventions_name,
         "J1": r.J[0], "J2": r.J[1], "objective": r.objective,
         "alpha": d.alpha, "nu": d.nu, "J1_star": d.J1_star, "delta": d.delta,
-        "U": r.U, "X": r.Z[:, : len(xi)],
+        "U": r.U, "X": problem.plant_trajectory(r.Z),
         "s_r": s_r, "sdot_r": sdot_r, "iterations": d.iterations, "solve_time_s": d.solve_time_s,
         "stages": d.stages,
     }

@@ -128,6 +128,9 @@ def write_run(log: ClosedLoopLog, out_dir: str | FsPath, label: str | None = Non
         "vs_min": float(log.problem.ocp.lbu[3]), "vs_max": float(log.problem.ocp.ubu[3]),
         "horizon": sc.horizon, "dt": sc.dt, "weights": sc.weights_name,
         "path": {"type": sc.path.kind, **sc.path.params},
+        "coordinates": sc.coordinates,  # Section V (docs/section5.md)
+        **({"terminal": sc.terminal, "alpha_rule": sc.alpha_rule, "epsilon_rule": sc.epsilon_rule, "q_eps": sc.q_eps}
+           if sc.coordinates == "error" else {}),
         **(extra or {}),
     }
     write_json(out / "run.json", meta)

@@ -1,0 +1,241 @@
+"""Section V: the MOMPC problem as the regulation of the error dynamics (25), Remark 3.
+
+Plant state ξ = (x, y, ψ, u, v, r, s, ṡ) under the path dynamics (39), input
+ω = (F_u, F_v, F_r, s̈). The error coordinates of (33)-(34), taken about the ZPE
+manifold p_x(s, ṡ) of (9),
+
+    x̃ = −cos ψ e_x − sin ψ e_y,  ỹ = sin ψ e_x − cos ψ e_y,  ψ̃ = −wrap(ψ − p_ψ),
+    ũ = u − p_u cos ψ̃ + p_v sin ψ̃,  ṽ = v − p_u sin ψ̃ − p_v cos ψ̃,  r̃ = r − p_r,
+
+with (e_x, e_y) = (x − p_x, y − p_y) (the kinematic error in the vessel-parallel frame)
+
+(the third row of (34) is garbled in the text; r̃ = r − p_r is what (35)-(36) use),
+give the OCP state z = (x̃, ỹ, ψ̃, ũ, ṽ, r̃, s, ṡ): a diffeomorphism of ξ for fixed
+(s, ṡ), with ξ̃ = 0 exactly on the manifold.
+
+Choices (docs/section5.md):
+- OCP input = the physical ω, so the input set Ω̃ is the thrust box and the closed
+  loop applies the OCP's first input unchanged. The error control ω̃ = τ̃ of (35) is
+  a function of (z, ω); it enters J1 as a residual.
+- Error dynamics h̃ = T ∘ h ∘ T⁻¹: the plant's discretisation h (RK4 or Euler) in ξ,
+  mapped back to the error coordinates, so the prediction is exact for the plant.
+- J1 (38): L1 = ‖ξ̃‖²_Q1 + ‖τ̃‖²_R1 on the six error coordinates (the zero
+  entries of ξ̃ = col(η̃, ṽ, 0), ω̃ = col(τ̃, 0) are left out), E1 = ‖ξ̃_N‖²_P1.
+  J2 as (13b), on ξ = T⁻¹(z), as the plain second-order problem builds it.
+- Terminal set Π̃ of (27)/(30): ξ̃_N = 0 through lbx_N = ubx_N = 0 on the six error
+  coordinates (also ṡ_N = 0 for ``rest``), or a box, or none; ṡ keeps its
+  forward-motion bounds; s is free.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from problems.integrators import INTEGRATORS
+from problems.manifold import feedforward_forces, path_reference, wrap_angle, zpe_state
+from problems.mompc import NU, MOMPCProblem, _state_error, augmented_ode, build_problem_parts
+from problems.ocp import OCP, Objective
+from problems.paths import Path
+from problems.presets import ERROR_STATE_NAMES, INPUT_NAMES
+from problems.scenario import Scenario
+from problems.vehicle import Vehicle
+
+NX = 8  # (x̃, ỹ, ψ̃, ũ, ṽ, r̃, s, ṡ)
+NE = 6  # the error coordinates proper
+
+
+def _zpe(path: Path, s: ca.SX, sdot: ca.SX) -> ca.SX:
+    """p_x(s, ṡ) of (9) at any expression s (the path derivatives need a symbol)."""
+    s_, sd_ = ca.SX.sym("s"), ca.SX.sym("sdot")
+    return ca.Function("zpe", [s_, sd_], [zpe_state(path, s_, sd_)])(s, sdot)
+
+
+def to_error(path: Path, xi: ca.SX) -> ca.SX:
+    """z = T(ξ): the error coordinates (33)-(34) plus (s, ṡ)."""
+    x, y, psi, u, v, r, s, sdot = ca.vertsplit(xi)
+    p = _zpe(path, s, sdot)
+    ex, ey = x - p[0], y - p[1]
+    psi_t = -wrap_angle(psi - p[2])
+    return ca.vertcat(
+        -ca.cos(psi) * ex - ca.sin(psi) * ey,
+        ca.sin(psi) * ex - ca.cos(psi) * ey,
+        psi_t,
+        u - p[3] * ca.cos(psi_t) + p[4] * ca.sin(psi_t),
+        v - p[3] * ca.sin(psi_t) - p[4] * ca.cos(psi_t),
+        r - p[5],
+        s,
+        sdot,
+    )
+
+
+def from_error(path: Path, z: ca.SX) -> ca.SX:
+    """ξ = T⁻¹(z), ψ in (p_ψ − π, p_ψ + π]; the rotation of (33) is orthogonal, so inverted by its transpose."""
+    xt, yt, psi_t, ut, vt, rt, s, sdot = ca.vertsplit(z)
+    p = _zpe(path, s, sdot)
+    psi = p[2] - psi_t
+    c, sn = ca.cos(psi), ca.sin(psi)
+    return ca.vertcat(
+        p[0] - c * xt + sn * yt,
+        p[1] - sn * xt - c * yt,
+        psi,
+        ut + p[3] * ca.cos(psi_t) - p[4] * ca.sin(psi_t),
+        vt + p[3] * ca.sin(psi_t) + p[4] * ca.cos(psi_t),
+        rt + p[5],
+        s,
+        sdot,
+    )
+
+
+def error_control(scenario: Scenario, xi: ca.SX, omega: ca.SX) -> ca.SX:
+    """τ̃ = d(ũ, ṽ, r̃)/dt along ξ̇ = (f(x, τ), ṡ, s̈): the error control of (35), by AD.
+
+    (36) states ṽ̃̇ = τ̃; differentiating the map is exact and needs no copy of the
+    printed (35) (tests compare it with (35)).
+    """
+    xs = ca.SX.sym("xi", NX)
+    vel_err = to_error(scenario.path, xs)[3:6]
+    rate = ca.jtimes(vel_err, xs, augmented_ode(scenario)(xs, omega))
+    return ca.substitute(rate, xs, xi)
+
+
+def printed_error_control(vehicle: Vehicle, path: Path, z: ca.SX, omega: ca.SX) -> ca.SX:
+    """τ̃ as printed in (35), with p_v = ṗ_v = 0 (9b) and M_ṙ for the printed M_v̇ of τ̃_3 (NOTES.md, item 1)."""
+    V = vehicle
+    _, _, pt, ut, vt, rt, s, sdot = ca.vertsplit(z)
+    s_, sd_, sdd_ = ca.SX.sym("s"), ca.SX.sym("sd"), ca.SX.sym("sdd")
+    nu_p = zpe_state(path, s_, sd_)[3:6]
+    nu_dot = ca.jacobian(nu_p, s_) * sd_ + ca.jacobian(nu_p, sd_) * sdd_
+    ref = ca.Function("ref", [s_, sd_, sdd_], [nu_p, nu_dot])
+    (pu, pv, pr), (dpu, dpv, dpr) = (ca.vertsplit(a) for a in ref(s, sdot, omega[3]))
+    u = ut + pu * ca.cos(pt) - pv * ca.sin(pt)
+    v = vt + pu * ca.sin(pt) + pv * ca.cos(pt)
+    r = rt + pr
+    return ca.vertcat(
+        omega[0] / V.M_u + V.M_v / V.M_u * v * r - V.X_u / V.M_u * u - V.D_u / V.M_u * u * ca.fabs(u)
+        - (dpu * ca.cos(pt) + pu * ca.sin(pt) * rt - dpv * ca.sin(pt) + pv * ca.cos(pt) * rt),
+        omega[1] / V.M_v - V.M_u / V.M_v * u * r - V.Y_v / V.M_v * v - V.D_v / V.M_v * v * ca.fabs(v)
+        - (dpu * ca.sin(pt) - pu * ca.cos(pt) * rt + dpv * ca.cos(pt) + pv * ca.sin(pt) * rt),
+        omega[2] / V.M_r - (V.M_v - V.M_u) / V.M_r * u * v - V.N_r / V.M_r * r
+        - V.D_r / V.M_r * r * ca.fabs(r) - dpr,
+    )
+
+
+def printed_error_kinematics(z: ca.SX, p_r: ca.SX) -> ca.SX:
+    """(d/dt)(x̃, ỹ, ψ̃) of (36): (p_r ỹ − ũ + ỹ r̃, −p_r x̃ − ṽ − x̃ r̃, −r̃)."""
+    xt, yt, _, ut, vt, rt = ca.vertsplit(z[:NE])
+    return ca.vertcat(p_r * yt - ut + yt * rt, -p_r * xt - vt - xt * rt, -rt)
+
+
+@dataclass(frozen=True)
+class ErrorMOMPCProblem(MOMPCProblem):
+    """The Section V problem: the OCP in the error coordinates, the maps to and from ξ."""
+
+    _to_error: ca.Function  # ξ -> z
+    _from_error: ca.Function  # z -> ξ
+    _kappa: ca.Function  # z -> ω, the local controller of Assumptions 3-4
+    _l1: ca.Function  # (z, ω) -> L1 of (38)
+
+    def augment(self, xi: np.ndarray, vs_prev: float) -> np.ndarray:
+        """z_0 = T(ξ) (the path input last applied is not needed: ṡ is a state)."""
+        return np.asarray(self._to_error(np.asarray(xi, dtype=float))).ravel()
+
+    def error_state(self, xi: np.ndarray) -> np.ndarray:
+        """ξ̃ = (x̃, ỹ, ψ̃, ũ, ṽ, r̃) of the measured ξ."""
+        return self.augment(xi, 0.0)[:NE]
+
+    def plant_state(self, z: np.ndarray) -> np.ndarray:
+        return np.asarray(self._from_error(np.asarray(z, dtype=float))).ravel()
+
+    def plant_trajectory(self, Z: np.ndarray) -> np.ndarray:
+        """ξ_k = T⁻¹(z_k), rows."""
+        return np.array([self.plant_state(z) for z in np.asarray(Z)])
+
+    def kappa(self, z: np.ndarray) -> np.ndarray:
+        """κ(ξ̃): the manifold's feed-forward thrust at (s, ṡ) with s̈ = 0, clipped to Ω.
+
+        It keeps ξ̃ = 0 exactly where the feed-forward is constant over a step (ṡ = 0,
+        lines, circles); elsewhere to O(dt²): see docs/section5.md.
+        """
+        return np.clip(np.asarray(self._kappa(np.asarray(z, dtype=float))).ravel(), self.ocp.lbu, self.ocp.ubu)
+
+    def stage_cost_1(self, z: np.ndarray, omega: np.ndarray) -> float:
+        """L1(ξ̃, ω̃) of (38) at OCP state z and input ω."""
+        return float(self._l1(z, omega))
+
+    def theorem3_epsilon(self, z_prev: np.ndarray, omega_prev: np.ndarray, z: np.ndarray) -> float:
+        """Theorem 3: ε = L1(ξ̃₋₁,₀, ω̃*₋₁,₀) − ξ̃ᵀ Q_ε ξ̃ with Q_ε = q_eps · Q1 (unclamped)."""
+        q_eps = self.scenario.q_eps * np.asarray(self.scenario.weights.Q1[:NE])
+        e = np.asarray(z, dtype=float)[:NE]
+        return self.stage_cost_1(z_prev, omega_prev) - float(e @ (q_eps * e))
+
+
+def terminal_set(scenario: Scenario, lbx: np.ndarray, ubx: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(lbx_N, ubx_N) for Π̃: the six error coordinates fixed at 0 (``origin``; ``rest`` also ṡ = 0),
+    in a box, or free."""
+    if scenario.terminal == "none":
+        return None, None
+    half = np.asarray(scenario.terminal_box, dtype=float) if scenario.terminal == "box" else np.zeros(NE)
+    lb, ub = lbx.copy(), ubx.copy()
+    lb[:NE], ub[:NE] = -half, half
+    if scenario.terminal == "rest":
+        # At rest on the manifold κ = 0 keeps ξ̃ = 0 exactly: Assumptions 3-4 hold for J1.
+        lb[7] = ub[7] = 0.0
+    return lb, ub
+
+
+def build_error_problem(scenario: Scenario) -> ErrorMOMPCProblem:
+    """Compile a ``coordinates = "error"`` scenario: (25) with (33)-(36), (39) and Π̃ (27)/(30)."""
+    conv, path, W, N, dt = scenario.conventions, scenario.path, scenario.weights, scenario.horizon, scenario.dt
+    z = ca.SX.sym("z", NX)
+    u = ca.SX.sym("u", NU)
+    p = ca.SX.sym("p", 2)
+    xi = from_error(path, z)
+    xi_next = INTEGRATORS[conv.integrator](augmented_ode(scenario), xi, u, dt)
+    dynamics = ca.Function("F", [z, u], [to_error(path, xi_next)], ["z", "u"], ["z_next"])
+
+    tau_t = error_control(scenario, xi, u)
+    r1 = ca.vertcat(z[:NE], tau_t)
+    r1_N = z[:NE]
+    # J2 (13b) in the plant coordinates, as in the plain problem under (39).
+    if conv.input_reference == "none":
+        u_err = u
+    else:
+        u_err = u - ca.vertcat(feedforward_forces(scenario.vehicle, path, p[0], p[1], 0), 0)
+    ref2 = path_reference(path, p[0], p[1])
+    r2 = ca.vertcat(_state_error(xi, ref2), u_err)
+    r2_N = _state_error(xi, ref2)
+    objectives = (
+        Objective("J1", ca.Function("r_J1", [z, u, p], [r1], ["z", "u", "p"], ["r"]),
+                  np.tile(np.concatenate([W.Q1[:NE], W.R1[:3]]), (N, 1)),
+                  ca.Function("rN_J1", [z, p], [r1_N], ["z", "p"], ["r"]), np.asarray(W.P1[:NE], dtype=float)),
+        Objective("J2", ca.Function("r_J2", [z, u, p], [r2], ["z", "u", "p"], ["r"]),
+                  np.tile(np.concatenate([W.Q2, W.R2]), (N, 1)),
+                  ca.Function("rN_J2", [z, p], [r2_N], ["z", "p"], ["r"]), np.asarray(W.P2, dtype=float)),
+    )
+
+    fmax = np.asarray(scenario.force_max, dtype=float)
+    lbu = np.concatenate([-fmax, [-scenario.sddot_max]])
+    ubu = np.concatenate([fmax, [scenario.sddot_max]])
+    lbx, ubx = np.full(NX, -np.inf), np.full(NX, np.inf)
+    lbx[7], ubx[7] = conv.vs_min, conv.vs_max  # forward motion ṡ ≥ 0 (39)
+    lbx_N, ubx_N = terminal_set(scenario, lbx, ubx)
+    ocp = OCP(
+        N=N, dynamics=dynamics, objectives=objectives, lbu=lbu, ubu=ubu, lbx=lbx, ubx=ubx,
+        np_stage=2, state_names=ERROR_STATE_NAMES, input_names=INPUT_NAMES[:3] + ("sddot",),
+        lbx_N=lbx_N, ubx_N=ubx_N,
+    )
+
+    xs = ca.SX.sym("xi", NX)
+    kappa = ca.vertcat(feedforward_forces(scenario.vehicle, path, z[6], z[7], 0), 0)
+    l1 = ca.dot(objectives[0].stage_weight[0] * r1, r1)
+    parts = build_problem_parts(scenario)
+    return ErrorMOMPCProblem(
+        scenario, ocp, *parts,
+        _to_error=ca.Function("T", [xs], [to_error(path, xs)]),
+        _from_error=ca.Function("T_inv", [z], [xi]),
+        _kappa=ca.Function("kappa", [z], [kappa]),
+        _l1=ca.Function("L1", [z, u], [l1]),
+    )
