@@ -27,6 +27,12 @@ OBJECTIVE_AGREEMENT = {"default": 1e-6, "pmp-newton": 1e-3, "pmp-cgmres": 1e-3, 
 RTI_BACKENDS = ("sqp-clarabel", "sqp-piqp")
 
 
+# Left out of the default comparison and the benchmark suites (run them by name, e.g.
+# `mompc compare --solvers sqp-cvxpy-osqp`): OSQP (ADMM) hits its iteration limit on these
+# SQP subproblems and fails every closed-loop step (measured: 20 of 20, about 1 s per step).
+NOT_BY_DEFAULT = {"sqp-cvxpy-osqp": "OSQP fails the SQP subproblems at its iteration limit"}
+
+
 @dataclass(frozen=True)
 class Configuration:
     label: str
@@ -48,9 +54,10 @@ def _accepts(name: str, option: str) -> bool:
 
 
 def configurations(names: list[str] | None = None) -> list[Configuration]:
-    """Every available backend with its defaults, plus the real-time-iteration mode where it exists."""
+    """The named backends (default: every available one but NOT_BY_DEFAULT) with their defaults,
+    plus the real-time-iteration mode of RTI_BACKENDS."""
     configs = []
-    for name in names or available_solvers():
+    for name in names or [n for n in available_solvers() if n not in NOT_BY_DEFAULT]:
         configs.append(Configuration(name, name))
         if name in RTI_BACKENDS and _accepts(name, "mode"):
             configs.append(Configuration(f"{name}-rti", name, {"mode": "rti"}, closed_loop_only=True))
