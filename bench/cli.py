@@ -63,6 +63,13 @@ def cmd_solve(args: argparse.Namespace) -> int:
     return 0 if d.success else 1
 
 
+def _all() -> list[str]:
+    """What ``--solver all`` means: the default comparison's backends (bench/backends.py)."""
+    from bench.backends import configurations
+
+    return list(dict.fromkeys(c.solver for c in configurations()))
+
+
 def _output_dir(value: str, probe: str) -> Path:
     """Create the output directory and try its first file up front: a bad --out fails before any work."""
     out = Path(value)
@@ -94,9 +101,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from bench.reproduce import PAPER_DT, reproduce
     from problems.scenario import MAX_STEPS
     from problems.validate import number
-    from solvers import available_solvers, make_solver
+    from solvers import make_solver
 
-    names = available_solvers() if args.solver == "all" else list(dict.fromkeys(n.strip() for n in args.solver.split(",")))
+    names = _all() if args.solver == "all" else list(dict.fromkeys(n.strip() for n in args.solver.split(",")))
     for name in names:
         make_solver(name)  # an unknown name fails before any work
     if names[0] != "ipopt" and "ipopt" in names:
@@ -128,7 +135,7 @@ def cmd_theorem1(args: argparse.Namespace) -> int:
     from solvers import SOLVERS, available_solvers
 
     scenario = load_scenario(args.scenario)
-    names = available_solvers() if args.solver == "all" else _names("--solver", args.solver, list(SOLVERS))
+    names = _all() if args.solver == "all" else _names("--solver", args.solver, list(SOLVERS))
     if names and set(names) - set(available_solvers()):
         raise ScenarioError("--solver", f"not available here: {', '.join(sorted(set(names) - set(available_solvers())))}")
     epsilons = None if not args.epsilon else [number("--epsilon", e, nonneg=True) for e in args.epsilon]
@@ -205,7 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("reproduce", help="Section VI of the paper under both convention presets")
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--solver", default="ipopt",
-                   help="a backend, a comma-separated list, or 'all' (claims per backend; the first runs the experiments)")
+                   help="a backend, a comma-separated list, or all (the default comparison's backends; claims per backend, the first runs the experiments)")
     p.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run (default 20)")
     p.set_defaults(fn=cmd_reproduce)
     p = sub.add_parser("compare", help="every available backend on the paper's scenarios, then the report")

@@ -101,14 +101,16 @@ class MOMPCController:
         delta = pb.scenario.lo_delta(J1_star)
         if pb.scenario.epsilon_rule == "theorem3":
             return self._decide_theorem3(z0, P, r1, stages)
-        # Stage 2 starts from the stage-1 solution; multipliers from the previous stage-2 solve.
-        guess = Guess(r1.Z, r1.U)
-        if self._plan is not None:
-            prev = self._plan.shifted()
-            guess = Guess(r1.Z, r1.U, prev.lam_dyn, prev.lam_u, prev.lam_z, prev.nu)
-        r2 = self._solve(z0, P, Scalarization((0.0, 1.0), ((0, delta),)), guess)
+        r2 = self._solve(z0, P, Scalarization((0.0, 1.0), ((0, delta),)), self._stage2_guess(r1))
         stages.append(_stage_record("lo2", r2))
         return self._finish(r2, P, stages, J1_star=J1_star, delta=delta)
+
+    def _stage2_guess(self, r1: SolveResult) -> Guess:
+        """Stage 2 starts from the stage-1 solution, with the multipliers of the previous stage-2 solve."""
+        if self._plan is None:
+            return Guess(r1.Z, r1.U)
+        prev = self._plan.shifted()
+        return Guess(r1.Z, r1.U, prev.lam_dyn, prev.lam_u, prev.lam_z, prev.nu)
 
     def _finish(self, r: SolveResult, P: np.ndarray, stages: list[dict], **extra) -> Decision:
         if not r.success:
@@ -218,11 +220,7 @@ class MOMPCController:
             shift_stats = {"J1_shift": float(pb.ocp.evaluate(Z0, U0, P)[0]),
                            "shift_terminal_error": self._terminal_error(Z0[-1])}
         delta = J1_star + max(0.0, eps_raw)
-        guess = Guess(r1.Z, r1.U)
-        if self._plan is not None:
-            prev = self._plan.shifted()
-            guess = Guess(r1.Z, r1.U, prev.lam_dyn, prev.lam_u, prev.lam_z, prev.nu)
-        r2 = self._solve(z0, P, Scalarization((0.0, 1.0), ((0, delta),)), guess)
+        r2 = self._solve(z0, P, Scalarization((0.0, 1.0), ((0, delta),)), self._stage2_guess(r1))
         stages.append(_stage_record("lo2", r2))
         stage2_ok = r2.success
         r = r2 if stage2_ok else replace(r1, status=f"stage 2: {r2.status}; stage-1 plan applied")

@@ -15,6 +15,7 @@ first ``warmup`` steps (warm starts only).
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from typing import Callable, Iterable
 
@@ -144,20 +145,38 @@ def solve_study(problem: MOMPCProblem, log: ClosedLoopLog, configs: Iterable[Con
 
 
 def scaling_study(problem: MOMPCProblem, configs: Iterable[Configuration], horizons: Iterable[int],
-                  steps: int = 30, warmup: int = 5, progress: Callable[[str], None] | None = None) -> list[dict]:
-    """Rows of SCALING_COLUMNS: warm closed-loop step times over the horizon N."""
+                  steps: int = 30, warmup: int = 5, progress: Callable[[str], None] | None = None,
+                  budget_s: float = 30.0) -> list[dict]:
+    """Rows of SCALING_COLUMNS: warm closed-loop step times over the horizon N.
+
+    A configuration is not run at the next N when its run at this N (wall time, building
+    and compiling included), scaled by the cube of the ratio of the horizons (a dense
+    factorisation's growth), would exceed ``budget_s``; its row says so. The study stays
+    bounded when a method scales badly.
+    """
     rows = []
+    over: dict[str, str] = {}
+    horizons = sorted(horizons)
     for N in horizons:
         pb = build_problem(problem.scenario.with_(horizon=N))
         for config in configs:
+            row = {"scenario": pb.scenario.name, "solver": config.label, "backend": config.solver, "horizon": N}
+            if config.label in over:
+                rows.append({**row, "steps": 0, "failed_steps": 0, "status": over[config.label]})
+                continue
             if progress:
                 progress(f"scaling {pb.scenario.name} N = {N}: {config.label}")
-            row = {"scenario": pb.scenario.name, "solver": config.label, "backend": config.solver, "horizon": N}
+            started = time.perf_counter()
             try:
                 log = run_closed_loop(pb, config.make(), steps=steps)
             except Exception as exc:  # noqa: BLE001
                 rows.append({**row, "steps": 0, "failed_steps": steps, "status": f"error: {exc}".splitlines()[0]})
                 continue
+            wall = time.perf_counter() - started
+            later = [n for n in horizons if n > N]
+            if later and wall * (later[0] / N) ** 3 > budget_s:
+                over[config.label] = (f"not run: {wall:.1f} s at N = {N}, projected over the {budget_s:g} s budget "
+                                      f"at N = {later[0]} (growth as N³)")
             applied = log.rows[warmup:-1]
             times = np.array([r["solve_time_s"] for r in applied], dtype=float)
             rows.append({

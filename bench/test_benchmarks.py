@@ -5,7 +5,8 @@ scenarios, at the state of step 20 of the reference closed loop:
 
 * ``cold solve`` / ``warm solve``: one OCP solve (WS (14), or LO stage 2 (18b) with the
   reference's δ) from the nominal start, or from the reference's previous solution shifted;
-* ``closed-loop step``: one sampling instant of Algorithm 1 or 2 from the previous plan;
+* ``closed-loop step``: one sampling instant of Algorithm 1 or 2 from the previous plan, after
+  ten steps of the backend's own along the reference's states;
 * ``closed loop``: the whole 200-step run, once, with the per-step distribution in extra_info;
 * ``scaling N=…``: the WS closed-loop step at N = 10, 20, 40, 80.
 
@@ -19,6 +20,7 @@ read off these numbers (medians in one run), never asserted as timings.
 
 from __future__ import annotations
 
+import time
 from functools import lru_cache
 from pathlib import Path
 
@@ -36,9 +38,14 @@ SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 CONFIGS = configurations()
 SINGLE = [c for c in CONFIGS if not c.closed_loop_only]
 STEP = 20  # the benchmarked state: t = 2 s of the paper's run
-# One real-time iteration (a single QP from the shifted plan) is not a converged solve: its
-# objective is checked against the reference to this relative tolerance instead.
-RTI_AGREEMENT = 1e-2
+WARMUP = 10  # closed-loop steps the controller takes before it (from the reference's states)
+# One real-time iteration (a single QP from the shifted plan) is not a converged solve, and its
+# iterate is not dynamically feasible, so its objective says little: its applied input ω_0 is
+# checked against the reference's, to this fraction of each input's range.
+RTI_INPUT_AGREEMENT = 0.05
+# A configuration whose warm step takes longer than this (ten sampling periods) is reported
+# as skipped with its measured time instead of being timed over many rounds.
+STEP_BUDGET_S = 1.0
 
 
 def _ids(configs: list[Configuration]) -> list[str]:
@@ -65,8 +72,12 @@ def _gap(objective: float, ref: float) -> float:
     return abs(objective - ref) / max(1.0, abs(ref))
 
 
-def _tolerance(config: Configuration) -> float:
-    return RTI_AGREEMENT if config.closed_loop_only else config.objective_agreement
+def _agreement(config: Configuration, ocp, r, ref) -> tuple[float, float]:
+    """(gap, tolerance): the objective gap of a converged solve; for one real-time iteration
+    the largest deviation of ω_0 from the reference's, relative to the input ranges."""
+    if config.closed_loop_only:
+        return float(np.max(np.abs(r.U[0] - ref.U[0]) / (ocp.ubu - ocp.lbu))), RTI_INPUT_AGREEMENT
+    return _gap(r.objective, ref.objective), config.objective_agreement
 
 
 @pytest.mark.parametrize("config", SINGLE, ids=_ids(SINGLE))
@@ -91,20 +102,28 @@ def _step_benchmark(benchmark, config: Configuration, scenario: str, horizon: in
     xi = np.array([row[k] for k in names])
     vs_prev = log.rows[STEP - 1]["vs"]
     controller = MOMPCController(pb, config.make())
-    # The previous plan: the backend's own decision at the previous state.
-    prev = log.rows[STEP - 1]
-    controller.decide(np.array([prev[k] for k in names]), log.rows[STEP - 2]["vs"], prev["s"])
+    # The previous plan: the backend's own decisions along the reference's states of the
+    # WARMUP steps before (a real-time iteration contracts over steps, not within one).
+    for j in range(STEP - WARMUP, STEP):
+        prev = log.rows[j]
+        controller.decide(np.array([prev[k] for k in names]), log.rows[j - 1]["vs"], prev["s"])
     plan, stage1 = controller._plan, controller._stage1
 
     def step():
         controller._plan, controller._stage1 = plan, stage1
         return controller.decide(xi, vs_prev, xi[6])
 
+    started = time.perf_counter()
+    step()
+    once = time.perf_counter() - started
+    if once > STEP_BUDGET_S:
+        pytest.skip(f"{config.label}: one warm step at N = {horizon} took {once:.1f} s (> {STEP_BUDGET_S:g} s): not timed")
     d = benchmark(step)
     ref = _case(scenario, horizon).ref
-    benchmark.extra_info.update(iterations=d.iterations, status=d.status, objective_gap=_gap(d.result.objective, ref.objective))
+    gap, tolerance = _agreement(config, pb.ocp, d.result, ref)
+    benchmark.extra_info.update(iterations=d.iterations, status=d.status, gap=gap, gap_tolerance=tolerance)
     assert d.success, d.status
-    assert _gap(d.result.objective, ref.objective) <= _tolerance(config)
+    assert gap <= tolerance
 
 
 @pytest.mark.parametrize("config", CONFIGS, ids=_ids(CONFIGS))

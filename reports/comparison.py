@@ -434,6 +434,9 @@ def write_report(res: Results, out: str | Path, title: str = "mompc-bench: solve
             png = figs / f"scaling_{scenario}.png"
             slopes = plot_scaling(g, png, f"{scenario}: solve time over the horizon")
             doc.table(_slopes_table(g, slopes))
+            if "status" in g:
+                for _, row in g[g["status"].fillna("").astype(str) != ""].iterrows():
+                    doc.para(f"{row['solver']} at N = {int(row['horizon'])}: {row['status']}", note=True)
             doc.figure(png, f"{scenario}: median warm step time over N (log-log)")
 
     if res.benchmarks is not None and not res.benchmarks.empty:

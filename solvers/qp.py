@@ -16,6 +16,7 @@ new values (scattered into the fixed CSC order with precomputed permutations).
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -399,7 +400,9 @@ class CvxpyQP:
             g.value, h.value = data.lin_g[i], data.lin_h[i]
         cp = self._cp
         try:
-            self.problem.solve(solver=self.solver, **self.kwargs)
+            with warnings.catch_warnings():  # "solution may be inaccurate" is in the status returned below
+                warnings.simplefilter("ignore", UserWarning)
+                self.problem.solve(solver=self.solver, **self.kwargs)
         except cp.error.SolverError as exc:
             return _failed_solution(s, f"solver_error: {exc}".splitlines()[0], clock())
         status = self.problem.status
