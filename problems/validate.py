@@ -51,3 +51,10 @@ def choice(key: str, value: Any, choices: tuple[str, ...]) -> str:
     if not isinstance(value, str) or value not in choices:
         raise ScenarioError(key, f"must be one of {', '.join(repr(c) for c in choices)}, got {value!r}")
     return value
+
+
+def flag(key: str, value: Any) -> bool:
+    """true or false (a 0 or 1 is a typo, not a flag)."""
+    if not isinstance(value, bool):
+        raise ScenarioError(key, f"must be true or false, got {value!r}")
+    return value

@@ -18,14 +18,8 @@ import numpy as np
 
 from problems.errors import ScenarioError
 from problems.ocp import OCP, Guess, Scalarization
-from problems.validate import choice, integer, number
+from problems.validate import choice, flag, integer, number
 from solvers.result import SolveResult
-
-
-def _flag(key: str, value: Any) -> bool:
-    if not isinstance(value, bool):
-        raise ScenarioError(key, f"must be true or false, got {value!r}")
-    return value
 
 
 # option: (default, check); every check raises ScenarioError naming solver.<option>
@@ -37,7 +31,7 @@ OPTIONS: dict[str, tuple[Any, Callable[[str, Any], Any]]] = {
     "mu_strategy": ("monotone", lambda k, v: choice(k, v, ("monotone", "adaptive"))),
     "linear_solver": ("mumps", lambda k, v: choice(k, v, ("mumps",))),  # the one CasADi's wheels ship
     "nlp_scaling_method": ("gradient-based", lambda k, v: choice(k, v, ("gradient-based", "none"))),
-    "warm_start": (True, _flag),  # the previous solution's multipliers and a small initial μ
+    "warm_start": (True, flag),  # the previous solution's multipliers and a small initial μ
 }
 
 

@@ -85,15 +85,9 @@ import numpy as np
 
 from problems.errors import ScenarioError
 from problems.ocp import OCP, Guess, Scalarization
-from problems.validate import integer, number
+from problems.validate import flag, integer, number
 from solvers.cgmres import continuation_update
 from solvers.result import SolveResult
-
-
-def _flag(key: str, value: Any) -> bool:
-    if not isinstance(value, bool):
-        raise ScenarioError(key, f"must be true or false, got {value!r}")
-    return value
 
 
 def _unit_interval(key: str, value: Any) -> float:
@@ -120,7 +114,7 @@ OPTIONS: dict[str, tuple[Any, Callable[[str, Any], Any]]] = {
     "zeta_dt": (1.0, _unit_interval),  # C/GMRES: ζΔt
     "fd_step": (1e-6, lambda k, v: number(k, v, positive=True)),  # C/GMRES: h
     "krylov_dim": (15, lambda k, v: integer(k, v, 1, 1000)),  # C/GMRES: Krylov dimension
-    "jit": (True, _flag),  # C/GMRES: compile the update to C (CasADi's virtual machine without a compiler)
+    "jit": (True, flag),  # C/GMRES: compile the update to C (CasADi's virtual machine without a compiler)
     "al_rho": (1e-2, lambda k, v: number(k, v, positive=True)),  # initial AL penalty ρ (×10 on slow progress)
     "al_tol": (1e-9, lambda k, v: number(k, v, positive=True)),
     "al_max_outer": (100, lambda k, v: integer(k, v, 1, 100_000)),

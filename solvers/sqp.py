@@ -32,7 +32,7 @@ from scipy.linalg.lapack import dposv as _dposv
 
 from problems.errors import ScenarioError
 from problems.ocp import OCP, Guess, Scalarization
-from problems.validate import choice, integer, number
+from problems.validate import choice, flag, integer, number
 from solvers.qp import QPData, QPStructure, make_qp
 from solvers.result import SolveResult
 
@@ -56,17 +56,11 @@ OPTIONS: dict[str, tuple[Any, Callable[[str, Any], Any]]] = {
     "cone_switch": (1e-3, lambda k, v: number(k, v, nonneg=True)),
     "qp_tol": (0.0, lambda k, v: number(k, v, nonneg=True)),  # 0: tol/10 within [1e-10, 1e-9]
     # Compile the derivative functions to C (a C compiler on the path; seconds per OCP structure).
-    "jit": (False, lambda k, v: _flag(k, v)),
+    "jit": (False, flag),
     "qp_max_iter": (200, lambda k, v: integer(k, v, 1, 100_000)),
 }
 
-S_MAX = 100.0
-
-
-def _flag(key: str, value: Any) -> bool:
-    if not isinstance(value, bool):
-        raise ScenarioError(key, f"must be true or false, got {value!r}")
-    return value  # IPOPT's s_max in the scaling of the dual residual
+S_MAX = 100.0  # IPOPT's s_max in the scaling of the dual residual
 
 
 def _flat(M: ca.SX) -> ca.SX:

@@ -101,7 +101,7 @@ def test_ws_closed_loop_with_alpha_subproblem_converges():
     assert all(r["success"] for r in log.rows[:-1])
     e = error_norms(log)
     assert e[-1] < 0.1 * e[0]
-    alpha, alpha_d = log.column("alpha")[:-1], log.column("stat_alpha_d")[:-1]
+    alpha = log.column("alpha")[:-1]
     assert np.all((alpha >= 0) & (alpha <= 1))
     # Where (28) was solved and feasible, the applied J_W is within J_α.
     J_W = alpha * log.column("J1")[:-1] + (1 - alpha) * log.column("J2")[:-1]
