@@ -48,7 +48,11 @@ RTI_INPUT_AGREEMENT = 0.05
 STEP_BUDGET_S = 1.0
 
 
-def _ids(configs: list[Configuration]) -> list[str]:
+BY_LABEL = {c.label: c for c in CONFIGS}
+
+
+def _labels(configs: list[Configuration]) -> list[str]:
+    """Parameters are the labels (plain strings, so the saved JSON names the configuration)."""
     return [c.label for c in configs]
 
 
@@ -80,10 +84,11 @@ def _agreement(config: Configuration, ocp, r, ref) -> tuple[float, float]:
     return _gap(r.objective, ref.objective), config.objective_agreement
 
 
-@pytest.mark.parametrize("config", SINGLE, ids=_ids(SINGLE))
+@pytest.mark.parametrize("config", _labels(SINGLE))
 @pytest.mark.parametrize("start", ["cold", "warm"])
 @pytest.mark.parametrize("scenario", ["paper-ws", "paper-lo"])
 def test_solve(benchmark, scenario, start, config):
+    config = BY_LABEL[config]
     pb, case = _problem(scenario), _case(scenario)
     benchmark.group = f"{start} solve: {scenario} ({case.case})"
     guess = pb.cold_start(case.z0, case.P) if start == "cold" else case.warm
@@ -126,16 +131,18 @@ def _step_benchmark(benchmark, config: Configuration, scenario: str, horizon: in
     assert gap <= tolerance
 
 
-@pytest.mark.parametrize("config", CONFIGS, ids=_ids(CONFIGS))
+@pytest.mark.parametrize("config", _labels(CONFIGS))
 @pytest.mark.parametrize("scenario", ["paper-ws", "paper-lo"])
 def test_closed_loop_step(benchmark, scenario, config):
+    config = BY_LABEL[config]
     benchmark.group = f"closed-loop step: {scenario}"
     _step_benchmark(benchmark, config, scenario, 10)
 
 
-@pytest.mark.parametrize("config", CONFIGS, ids=_ids(CONFIGS))
+@pytest.mark.parametrize("config", _labels(CONFIGS))
 @pytest.mark.parametrize("horizon", [10, 20, 40, 80])
 def test_scaling(benchmark, horizon, config):
+    config = BY_LABEL[config]
     benchmark.group = f"scaling: paper-ws closed-loop step, N = {horizon}"
     _step_benchmark(benchmark, config, "paper-ws", horizon)
 
@@ -149,10 +156,11 @@ def _reference_run(scenario: str):
 TRACKING_RMS_M = 1e-2
 
 
-@pytest.mark.parametrize("config", CONFIGS, ids=_ids(CONFIGS))
+@pytest.mark.parametrize("config", _labels(CONFIGS))
 @pytest.mark.parametrize("scenario", ["paper-ws", "paper-lo"])
 def test_closed_loop(benchmark, scenario, config):
     """The paper's scenario, 200 steps at N = 10, once: the per-step distribution."""
+    config = BY_LABEL[config]
     benchmark.group = f"closed loop: {scenario}, 200 steps"
     pb = _problem(scenario)
     log = benchmark.pedantic(lambda: run_closed_loop(pb, config.make()), rounds=1, iterations=1)

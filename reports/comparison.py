@@ -236,6 +236,17 @@ def theorem1_table(cases: pd.DataFrame) -> pd.DataFrame:
     })
 
 
+def benchmark_table(benchmarks: pd.DataFrame) -> pd.DataFrame:
+    """pytest-benchmark medians per group, with IPOPT's median over each one's in the same group."""
+    b = benchmarks.copy()
+    b["median_ms"] = b["median_s"].astype(float) * 1e3
+    ref = b[b["solver"] == REFERENCE].groupby(["file", "group"])["median_ms"].first()
+    b["speedup_vs_ipopt"] = [ref.get((f, g), math.nan) / m if m > 0 else math.nan
+                             for f, g, m in zip(b["file"], b["group"], b["median_ms"])]
+    cols = ["group", "solver", "median_ms", "speedup_vs_ipopt", "rounds"] + [c for c in b.columns if c.startswith("extra_")]
+    return b[cols]
+
+
 def headline_table(closed: pd.DataFrame) -> pd.DataFrame:
     """Per solver, on every scenario it ran: success, shifted geometric mean, speed-up, RMS error."""
     if closed.empty:
@@ -254,7 +265,7 @@ COLUMN_TITLES = {
     "final_path_error_m": "final path error [m]", "mean_surge_last_5s": "surge, last 5 s [m/s]",
     "convergence_time_s": "converged at [s]", "max_constraint_violation": "max bound violation",
     "speedup_vs_ipopt": "speed-up vs ipopt (median)", "median_abs_gap": "|objective gap| median",
-    "max_abs_gap": "|objective gap| max", "max_kkt": "KKT residual max", "agree_rate": "agrees",
+    "max_abs_gap": "|objective gap| max", "rounds": "rounds", "max_kkt": "KKT residual max", "agree_rate": "agrees",
     "horizon": "N", "median_step_s": "median [ms]", "p95_step_s": "p95 [ms]", "slope": "slope",
     "epsilon": "ε", "case": "case", "nu": "ν", "alpha": "α", "kkt_ws_at_lo": "KKT of WS at LO",
     "warm_dU": "warm ΔU", "cold_dU": "cold ΔU", "all_success": "all solves ok",
@@ -441,10 +452,7 @@ def write_report(res: Results, out: str | Path, title: str = "mompc-bench: solve
 
     if res.benchmarks is not None and not res.benchmarks.empty:
         doc.heading("pytest-benchmark runs")
-        b = res.benchmarks.copy()
-        b["median_ms"] = b["median_s"].astype(float) * 1e3
-        cols = ["group", "solver", "median_ms", "rounds"] + [c for c in b.columns if c.startswith("extra_")]
-        doc.table(b[cols])
+        doc.table(benchmark_table(res.benchmarks))
 
     if res.theorem1 is not None and not res.theorem1.empty:
         doc.heading("Theorem 1: WS/LO dual-weight equivalence")

@@ -66,5 +66,7 @@ def write_results(root: Path) -> Path:
     (root / "bench.json").write_text(json.dumps({"machine_info": {}, "benchmarks": [
         {"group": "warm solve: synt-ws", "name": "test_warm[ipopt]", "params": {"config": "ipopt"},
          "stats": {"median": 0.003, "min": 0.002, "iqr": 0.0005, "rounds": 10}, "extra_info": {"iterations": 5}},
+        {"group": "warm solve: synt-ws", "name": "test_warm[fastqp]", "params": {"config": "fastqp"},
+         "stats": {"median": 0.0006, "min": 0.0005, "iqr": 0.0001, "rounds": 40}, "extra_info": {"iterations": 2}},
     ]}))
     return root

@@ -7,7 +7,7 @@ import pytest
 
 from bench.cli import main
 from reports.comparison import (
-    closed_loop_table, format_cell, headline_table, load_results, shifted_geometric_mean, solve_table, write_report,
+    benchmark_table, closed_loop_table, format_cell, headline_table, load_results, shifted_geometric_mean, solve_table, write_report,
 )
 from tests.report_fixtures import TIMES, write_results
 
@@ -73,6 +73,13 @@ def test_report_files_and_rendered_cells(results, tmp_path):
         assert f"figures/{png}" in md
     assert "slope" in md and "1.00" in md  # t ∝ N fits slope 1 for both solvers
     assert "warm solve: synt-ws" in md  # the benchmark table
+
+
+def test_benchmark_table_ratio_in_the_same_group(results):
+    t = benchmark_table(results.benchmarks).set_index("solver")
+    assert t.loc["ipopt", "median_ms"] == pytest.approx(3.0) and t.loc["fastqp", "median_ms"] == pytest.approx(0.6)
+    assert t.loc["fastqp", "speedup_vs_ipopt"] == pytest.approx(5.0) and t.loc["ipopt", "speedup_vs_ipopt"] == 1.0
+    assert t.loc["fastqp", "extra_iterations"] == 2 and t.loc["fastqp", "rounds"] == 40
 
 
 def test_format_cell():
