@@ -146,7 +146,7 @@ def solve_study(problem: MOMPCProblem, log: ClosedLoopLog, configs: Iterable[Con
 
 def scaling_study(problem: MOMPCProblem, configs: Iterable[Configuration], horizons: Iterable[int],
                   steps: int = 30, warmup: int = 5, progress: Callable[[str], None] | None = None,
-                  budget_s: float = 30.0) -> list[dict]:
+                  budget_s: float = 60.0) -> list[dict]:
     """Rows of SCALING_COLUMNS: warm closed-loop step times over the horizon N.
 
     A configuration is not run at the next N when its run at this N (wall time, building
