@@ -23,6 +23,7 @@ TRAJECTORY_COLUMNS = (
     "alpha", "nu", "J1", "J2", "solve_time_s", "status", "success",
     "J1_star", "delta", "iterations", "sdot",  # beyond the contract's columns: appended
 )
+STATE_COLUMNS = ("x", "y", "psi", "u", "v", "r", "s", "sdot")  # ξ; ṡ only under (39)
 
 
 @dataclass
@@ -32,6 +33,12 @@ class ClosedLoopLog:
     problem: MOMPCProblem
     solver: str
     rows: list[dict]
+
+    def state(self, k: int) -> tuple[np.ndarray, float]:
+        """(ξ measured at t_k, the path input applied before it: v_s⁻, 0 at k = 0)."""
+        row = self.rows[k]
+        xi = np.array([row[n] for n in STATE_COLUMNS[: len(self.problem.initial_xi())]], dtype=float)
+        return xi, 0.0 if k == 0 else float(self.rows[k - 1]["vs"])
 
     def column(self, name: str) -> np.ndarray:
         return np.array([np.nan if r.get(name) is None else r[name] for r in self.rows], dtype=float)
@@ -78,7 +85,7 @@ def run_closed_loop(
 
 def _state_row(t: float, xi: np.ndarray) -> dict:
     """The measured state; ṡ (a state only under the path dynamics (39)) in ``sdot``."""
-    return {"t": round(t, 12), **dict(zip(("x", "y", "psi", "u", "v", "r", "s", "sdot"), map(float, xi)))}
+    return {"t": round(t, 12), **dict(zip(STATE_COLUMNS, map(float, xi)))}
 
 
 def stderr_progress(label: str, every: int = 20) -> Callable[[int, int, dict], None]:

@@ -59,8 +59,9 @@ def run_compare(out: Path, scenarios: tuple[str, ...] = DEFAULT_SCENARIOS,
     solves: list[dict] = []
     scaling: list[dict] = []
     start = time.perf_counter()
+    built = {}
     for name in scenarios:
-        problem = build_problem(load_scenario(SCENARIO_DIR / f"{name}.toml"))
+        problem = built[name] = build_problem(load_scenario(SCENARIO_DIR / f"{name}.toml"))
         logs = {}
         for i, config in enumerate(configs, 1):
             progress(f"[{time.perf_counter() - start:5.0f} s] {name}: closed loop {i}/{len(configs)} {config.label}")
@@ -83,9 +84,9 @@ def run_compare(out: Path, scenarios: tuple[str, ...] = DEFAULT_SCENARIOS,
         if problem.scenario.formulation == "ws" and horizons:
             scaling += scaling_study(problem, configs, horizons, SCALING_STEPS, progress=progress)
             write_rows(results / "scaling.csv", SCALING_COLUMNS, scaling)
-    ws = next((n for n in scenarios if load_scenario(SCENARIO_DIR / f"{n}.toml").formulation == "ws"), None)
+    ws = next((n for n, pb in built.items() if pb.scenario.formulation == "ws"), None)
     if ws is not None and theorem:
-        problem = build_problem(load_scenario(SCENARIO_DIR / f"{ws}.toml"))
+        problem = built[ws]
         names = list(dict.fromkeys(c.solver for c in configs))
         progress(f"[{time.perf_counter() - start:5.0f} s] {ws}: Theorem 1 cases for {', '.join(names)}")
         cases, _ = cross_backend(problem, names, options={n: tight_options(n) for n in names})

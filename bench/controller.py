@@ -17,7 +17,7 @@ import numpy as np
 
 from problems.mompc import MOMPCProblem
 from problems.ocp import Guess, Scalarization
-from solvers import Solver
+from solvers import Solver, guarded_solve
 from solvers.result import SolveResult
 
 
@@ -71,11 +71,7 @@ class MOMPCController:
 
     def _solve(self, z0: np.ndarray, P: np.ndarray, scal: Scalarization, guess: Guess) -> SolveResult:
         """One backend call; an exception inside the backend becomes a failure status."""
-        try:
-            return self.solver.solve(self.problem.ocp, z0, P, scal, guess)
-        except Exception as exc:  # noqa: BLE001 - a backend's bug must not end a closed loop
-            status = f"error: {type(exc).__name__}: {exc}".splitlines()[0]
-            return SolveResult.failure(self.solver.name, self.problem.ocp, guess, status)
+        return guarded_solve(self.solver, self.problem.ocp, z0, P, scal, guess)
 
     def decide(self, xi: np.ndarray, vs_prev: float, s_r0: float) -> Decision:
         """Solve the MOMPC problem at state ξ; s_r0 starts the speed reference."""

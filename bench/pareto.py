@@ -25,10 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.theorem1 import j2_minimiser_span, safe_solve, start
+from bench.theorem1 import j2_minimiser_span
 from problems.mompc import MOMPCProblem
 from problems.ocp import Guess, Scalarization
-from solvers import Solver
+from solvers import Solver, guarded_solve
 
 COLUMNS = ("trace", "scenario", "solver", "horizon", "epsilon", "nu", "alpha", "J1", "J2",
            "success", "status", "dist", "J2_lo_at_J1", "front_gap")
@@ -36,12 +36,12 @@ COLUMNS = ("trace", "scenario", "solver", "horizon", "epsilon", "nu", "alpha", "
 
 def lo_trace(problem: MOMPCProblem, solver: Solver, epsilons: np.ndarray, xi: np.ndarray | None = None) -> list[dict]:
     """LO (18) for each ε: stage 2 started from the stage-1 solution, as in the closed loop."""
-    z0, P, cold = start(problem, xi)
-    r1 = safe_solve(solver, problem, z0, P, Scalarization((1.0, 0.0)), cold)
+    z0, P, cold = problem.start(xi)
+    r1 = guarded_solve(solver, problem.ocp, z0, P, Scalarization((1.0, 0.0)), cold)
     rows = []
     for eps in epsilons:
         delta = float(r1.J[0]) + float(eps)
-        r = safe_solve(solver, problem, z0, P, Scalarization((0.0, 1.0), ((0, delta),)), Guess(r1.Z, r1.U))
+        r = guarded_solve(solver, problem.ocp, z0, P, Scalarization((0.0, 1.0), ((0, delta),)), Guess(r1.Z, r1.U))
         nu = float(r.nu[0]) if len(r.nu) else math.nan
         rows.append(_row("lo", problem, solver, r, r1.success and r.success, epsilon=float(eps), nu=nu,
                          alpha=nu / (1 + nu)))
@@ -50,10 +50,10 @@ def lo_trace(problem: MOMPCProblem, solver: Solver, epsilons: np.ndarray, xi: np
 
 def ws_trace(problem: MOMPCProblem, solver: Solver, alphas: np.ndarray, xi: np.ndarray | None = None) -> list[dict]:
     """WS (21) from a cold start for each α."""
-    z0, P, cold = start(problem, xi)
+    z0, P, cold = problem.start(xi)
     rows = []
     for a in alphas:
-        r = safe_solve(solver, problem, z0, P, Scalarization((float(a), 1.0 - float(a))), cold)
+        r = guarded_solve(solver, problem.ocp, z0, P, Scalarization((float(a), 1.0 - float(a))), cold)
         rows.append(_row("ws", problem, solver, r, r.success, alpha=float(a)))
     return rows
 
@@ -98,15 +98,15 @@ def trace_distances(rows: list[dict]) -> None:
 
 def front_gaps(problem: MOMPCProblem, solver: Solver, rows: list[dict], xi: np.ndarray | None = None) -> None:
     """Fill ``J2_lo_at_J1`` and ``front_gap`` of the WS rows: LO solved at δ = J1 of each WS point."""
-    z0, P, cold = start(problem, xi)
-    r1 = safe_solve(solver, problem, z0, P, Scalarization((1.0, 0.0)), cold)
+    z0, P, cold = problem.start(xi)
+    r1 = guarded_solve(solver, problem.ocp, z0, P, Scalarization((1.0, 0.0)), cold)
     J2s = [r["J2"] for r in rows if r["success"]]
     j2_scale = max(max(J2s) - min(J2s), 1e-300) if J2s else 1.0
     for r in rows:
         if r["trace"] != "ws" or not r["success"]:
             continue
         # Started like the LO trace, from stage 1, so that it does not simply stay at the WS point.
-        lo = safe_solve(solver, problem, z0, P, Scalarization((0.0, 1.0), ((0, max(r["J1"], float(r1.J[0]))),)),
+        lo = guarded_solve(solver, problem.ocp, z0, P, Scalarization((0.0, 1.0), ((0, max(r["J1"], float(r1.J[0]))),)),
                         Guess(r1.Z, r1.U))
         if lo.success:
             r["J2_lo_at_J1"] = float(lo.J[1])

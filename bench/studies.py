@@ -26,6 +26,7 @@ from bench.closed_loop import ClosedLoopLog, run_closed_loop
 from bench.kkt import kkt_report
 from problems.mompc import MOMPCProblem, build_problem
 from problems.ocp import Guess, Scalarization
+from solvers import guarded_solve
 from solvers.result import SolveResult
 
 SOLVE_COLUMNS = (
@@ -50,20 +51,6 @@ class StudyProblem:
     ref: SolveResult
 
 
-def _guarded(solver, ocp, z0, P, scal, guess) -> SolveResult:
-    try:
-        return solver.solve(ocp, z0, P, scal, guess)
-    except Exception as exc:  # noqa: BLE001 - a backend's bug is a recorded failure
-        return SolveResult.failure(getattr(solver, "name", "?"), ocp, guess, f"error: {type(exc).__name__}: {exc}".splitlines()[0])
-
-
-def _state(log: ClosedLoopLog, k: int) -> tuple[np.ndarray, float]:
-    row = log.rows[k]
-    names = ("x", "y", "psi", "u", "v", "r", "s") + (("sdot",) if len(log.problem.initial_xi()) == 8 else ())
-    vs_prev = 0.0 if k == 0 else float(log.rows[k - 1]["vs"])
-    return np.array([row[n] for n in names], dtype=float), vs_prev
-
-
 def problems_at(problem: MOMPCProblem, log: ClosedLoopLog, k: int, ref_solver) -> list[StudyProblem]:
     """The problems of step k (s_r,0 = s(t_k)), warm-started from the reference at step k − 1."""
     out = []
@@ -71,7 +58,7 @@ def problems_at(problem: MOMPCProblem, log: ClosedLoopLog, k: int, ref_solver) -
     for j in (k - 1, k):
         if j < 0:
             continue
-        xi, vs_prev = _state(log, j)
+        xi, vs_prev = log.state(j)
         z0, P = problem.augment(xi, vs_prev), problem.stage_parameters(xi[6])
         cold = problem.cold_start(z0, P)
         if problem.scenario.formulation == "ws":
@@ -81,14 +68,14 @@ def problems_at(problem: MOMPCProblem, log: ClosedLoopLog, k: int, ref_solver) -
             cases = [("lo1", Scalarization((1.0, 0.0)))]
         now: dict[str, SolveResult] = {}
         for case, scal in cases:
-            ref = _guarded(ref_solver, problem.ocp, z0, P, scal, cold)
+            ref = guarded_solve(ref_solver, problem.ocp, z0, P, scal, cold)
             now[case] = ref
             if j == k:
                 out.append(StudyProblem(case, z0, P, scal, prev[case].as_guess().shifted() if case in prev else None, ref))
         if problem.scenario.formulation == "lo" and now["lo1"].success:
             r1 = now["lo1"]
             scal = Scalarization((0.0, 1.0), ((0, problem.scenario.lo_delta(float(r1.J[0]))),))
-            ref = _guarded(ref_solver, problem.ocp, z0, P, scal, Guess(r1.Z, r1.U))
+            ref = guarded_solve(ref_solver, problem.ocp, z0, P, scal, Guess(r1.Z, r1.U))
             now["lo2"] = ref
             if j == k:
                 warm = None
@@ -140,7 +127,7 @@ def solve_study(problem: MOMPCProblem, log: ClosedLoopLog, configs: Iterable[Con
             for pb in pbs:
                 starts = [("cold", problem.cold_start(pb.z0, pb.P))] + ([("warm", pb.warm)] if pb.warm else [])
                 for start, guess in starts:
-                    rows.append(_row(problem, config, pb, start, _guarded(solver, problem.ocp, pb.z0, pb.P, pb.scal, guess), k))
+                    rows.append(_row(problem, config, pb, start, guarded_solve(solver, problem.ocp, pb.z0, pb.P, pb.scal, guess), k))
     return rows
 
 

@@ -102,16 +102,12 @@ def test_solve(benchmark, scenario, start, config):
 
 def _step_benchmark(benchmark, config: Configuration, scenario: str, horizon: int) -> None:
     pb, log = _problem(scenario, horizon), _reference_log(scenario, horizon)
-    row = log.rows[STEP]
-    names = ("x", "y", "psi", "u", "v", "r", "s")
-    xi = np.array([row[k] for k in names])
-    vs_prev = log.rows[STEP - 1]["vs"]
+    xi, vs_prev = log.state(STEP)
     controller = MOMPCController(pb, config.make())
     # The previous plan: the backend's own decisions along the reference's states of the
     # WARMUP steps before (a real-time iteration contracts over steps, not within one).
     for j in range(STEP - WARMUP, STEP):
-        prev = log.rows[j]
-        controller.decide(np.array([prev[k] for k in names]), log.rows[j - 1]["vs"], prev["s"])
+        controller.decide(*log.state(j), log.rows[j]["s"])
     plan, stage1 = controller._plan, controller._stage1
 
     def step():

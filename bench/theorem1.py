@@ -16,14 +16,13 @@ Every case is a dict of plain floats, ints, bools, strings, lists and None (JSON
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 
 from bench.kkt import kkt_report
 from problems.mompc import MOMPCProblem
 from problems.ocp import Guess, Scalarization
-from solvers import Solver, make_solver
+from solvers import Solver, guarded_solve, make_solver
 from solvers.result import SolveResult
 
 # A cold-start WS solution counts as "the same point" below this relative distance in U.
@@ -40,24 +39,6 @@ ACTIVE_FRACTION = 0.1
 INACTIVE_FRACTION = 2.0
 
 
-def start(problem: MOMPCProblem, xi: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, Guess]:
-    """(z_0, P, cold-start guess) at state ξ (the scenario's initial state by default)."""
-    xi = problem.initial_xi() if xi is None else xi
-    z0 = problem.augment(xi, 0.0)
-    P = problem.stage_parameters(xi[6])
-    return z0, P, problem.cold_start(z0, P)
-
-
-def safe_solve(solver: Solver, problem: MOMPCProblem, z0, P, scal: Scalarization, guess: Guess) -> SolveResult:
-    """A solve whose exception (a backend bug) becomes a failure status, like a numerical failure."""
-    t = time.perf_counter()
-    try:
-        return solver.solve(problem.ocp, z0, P, scal, guess)
-    except Exception as exc:  # noqa: BLE001 - reported as an outcome, never hidden
-        return SolveResult.failure(getattr(solver, "name", "?"), problem.ocp, guess,
-                                   f"error: {type(exc).__name__}: {exc}", time.perf_counter() - t)
-
-
 def _f(x) -> float | None:
     """A plain float, None where not finite."""
     x = float(x)
@@ -71,9 +52,9 @@ def _solve_info(r: SolveResult) -> dict:
 
 def j2_minimiser_span(problem: MOMPCProblem, solver: Solver, xi: np.ndarray | None = None) -> dict:
     """J1*, and J1, J2 at the minimiser of J2 alone: the ε beyond which J1 ≤ δ is inactive."""
-    z0, P, cold = start(problem, xi)
-    r1 = safe_solve(solver, problem, z0, P, Scalarization((1.0, 0.0)), cold)
-    r2 = safe_solve(solver, problem, z0, P, Scalarization((0.0, 1.0)), cold)
+    z0, P, cold = problem.start(xi)
+    r1 = guarded_solve(solver, problem.ocp, z0, P, Scalarization((1.0, 0.0)), cold)
+    r2 = guarded_solve(solver, problem.ocp, z0, P, Scalarization((0.0, 1.0)), cold)
     return {"J1_star": _f(r1.J[0]), "J2_at_J1_star": _f(r1.J[1]), "J1_at_J2_star": _f(r2.J[0]),
             "J2_star": _f(r2.J[1]), "span": _f(r2.J[0] - r1.J[0]), "success": bool(r1.success and r2.success)}
 
@@ -93,17 +74,17 @@ def theorem1_case(problem: MOMPCProblem, solver: Solver, epsilon: float, xi: np.
     ν estimated from the problem by bench.kkt (``"problem"``), so that (a)-(c) still run.
     """
     ocp = problem.ocp
-    z0, P, cold = start(problem, xi)
+    z0, P, cold = problem.start(xi)
     case: dict = {"backend": getattr(solver, "name", "?"), "scenario": problem.scenario.name,
                   "horizon": int(ocp.N), "epsilon": float(epsilon), "cq_fails": float(epsilon) == 0.0}
 
-    r1 = safe_solve(solver, problem, z0, P, Scalarization((1.0, 0.0)), cold)
+    r1 = guarded_solve(solver, problem.ocp, z0, P, Scalarization((1.0, 0.0)), cold)
     case.update(J1_star=_f(r1.J[0]), stage1=_solve_info(r1))
     if not (r1.success and np.isfinite(r1.J[0])):
         return _failed(case, [r1], "stage 1 failed")
     delta = float(r1.J[0]) + epsilon
     lo = Scalarization((0.0, 1.0), ((0, delta),))
-    r2 = safe_solve(solver, problem, z0, P, lo, Guess(r1.Z, r1.U))
+    r2 = guarded_solve(solver, problem.ocp, z0, P, lo, Guess(r1.Z, r1.U))
     case.update(delta=delta, stage2=_solve_info(r2))
     if not np.all(np.isfinite(r2.U)) or not np.all(np.isfinite(r2.J)):
         return _failed(case, [r1, r2], "stage 2 returned no finite point")
@@ -118,8 +99,8 @@ def theorem1_case(problem: MOMPCProblem, solver: Solver, epsilon: float, xi: np.
 
     # WS multipliers are the LO ones scaled by (1 − α): J_W = (1 − α)(ᾱ J1 + J2).
     s = 1.0 - alpha
-    warm = safe_solve(solver, problem, z0, P, ws, Guess(r2.Z, r2.U, s * r2.lam_dyn, s * r2.lam_u, s * r2.lam_z))
-    cold_ws = safe_solve(solver, problem, z0, P, ws, cold)
+    warm = guarded_solve(solver, problem.ocp, z0, P, ws, Guess(r2.Z, r2.U, s * r2.lam_dyn, s * r2.lam_u, s * r2.lam_z))
+    cold_ws = guarded_solve(solver, problem.ocp, z0, P, ws, cold)
     ws_at_lo = float(np.dot(ws.weights, r2.J))
     u_norm = max(float(np.linalg.norm(r2.U)), 1e-300)
 

@@ -19,9 +19,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from bench.closed_loop import ClosedLoopLog
+from bench.closed_loop import STATE_COLUMNS, ClosedLoopLog
 from bench.metrics import MONOTONE_RTOL
-STATE_COLUMNS = ("x", "y", "psi", "u", "v", "r", "s", "sdot")
 
 
 @dataclass

@@ -127,6 +127,13 @@ class MOMPCProblem:
             U[:, 3] = np.clip(P[: self.ocp.N, 1], self.ocp.lbu[3], self.ocp.ubu[3])
         return U
 
+    def start(self, xi: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, Guess]:
+        """(z_0, P, cold start) of a single solve at ξ (the initial state by default), v_s⁻ = 0, s_r,0 = s."""
+        xi = self.initial_xi() if xi is None else np.asarray(xi, dtype=float)
+        z0 = self.augment(xi, 0.0)
+        P = self.stage_parameters(xi[6])
+        return z0, P, self.cold_start(z0, P)
+
     def cold_start(self, z0: np.ndarray, P: np.ndarray) -> Guess:
         """The nominal inputs with the states rolled out from z0."""
         U = self.nominal_inputs(P)

@@ -9,6 +9,7 @@ backend whose QP solver is not installed does not stop the others.
 from __future__ import annotations
 
 import importlib
+import time
 from typing import Any, Protocol
 
 import numpy as np
@@ -35,6 +36,17 @@ SOLVERS: dict[str, tuple[str, str, dict[str, Any]]] = {
     "pmp-newton": ("solvers.pmp", "PMPSolver", {"method": "newton"}),
     "pmp-cgmres": ("solvers.pmp", "PMPSolver", {"method": "cgmres"}),
 }
+
+
+def guarded_solve(solver: Solver, ocp: OCP, x0: np.ndarray, P: np.ndarray, scal: Scalarization,
+                  guess: Guess) -> SolveResult:
+    """``solver.solve``, with an exception inside the backend (a bug) returned as a failure status."""
+    started = time.perf_counter()
+    try:
+        return solver.solve(ocp, x0, P, scal, guess)
+    except Exception as exc:  # noqa: BLE001 - a backend's bug is a recorded outcome, never a crash of the run
+        status = f"error: {type(exc).__name__}: {exc}".splitlines()[0]
+        return SolveResult.failure(getattr(solver, "name", "?"), ocp, guess, status, time.perf_counter() - started)
 
 
 def available_solvers() -> list[str]:

@@ -18,17 +18,10 @@ TIGHT = {"tol": 1e-10}
 SCENARIOS = ["paper-ws", "paper-lo", "authors-ws", "authors-lo", "circle-ws", "line-lo", "figure8-ws", "waypoints-ws"]
 
 
-def _start(pb):
-    xi = pb.initial_xi()
-    z0 = pb.augment(xi, 0.0)
-    P = pb.stage_parameters(xi[6])
-    return z0, P, pb.cold_start(z0, P)
-
-
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_solutions_satisfy_kkt_computed_from_the_problem(name):
     pb = problem_for(name)
-    z0, P, cold = _start(pb)
+    z0, P, cold = pb.start()
     solver = IpoptSolver(TIGHT)
     a = pb.logistic_alpha(z0[:7])
     ws = Scalarization((a, 1 - a))
@@ -61,7 +54,7 @@ def _second_order(name):
 def test_second_order_path_dynamics_kkt_and_state_bound(name):
     """(39): ṡ is a state bounded by [vs_min, vs_max], s̈ the input."""
     pb = _second_order(name)
-    z0, P, cold = _start(pb)
+    z0, P, cold = pb.start()
     assert pb.ocp.nx == 8 and z0[7] == 0.0
     solver = IpoptSolver(TIGHT)
     for scal in (Scalarization((0.6, 0.4)), Scalarization((1.0, 0.0))):
@@ -76,7 +69,7 @@ def test_second_order_state_bound_is_checked_by_the_kkt_residual():
     """With ṡ held at its bound, dropping the state-bound multipliers would leave a residual."""
     pb = _second_order("paper-ws")
     pb = build_problem(pb.scenario.with_(conventions=replace(pb.scenario.conventions, vs_max=0.3)))
-    z0, P, cold = _start(pb)
+    z0, P, cold = pb.start()
     scal = Scalarization((0.6, 0.4))
     r = IpoptSolver(TIGHT).solve(pb.ocp, z0, P, scal, cold)
     assert r.success and np.isclose(r.Z[1:, 7], 0.3, atol=1e-7).any()
@@ -87,7 +80,7 @@ def test_second_order_state_bound_is_checked_by_the_kkt_residual():
 def test_kkt_check_rejects_a_point_that_leaves_the_objective_bound_slack():
     """The LO optimum for a slightly smaller δ is no KKT point for δ: J1 is slack there, so ν = 0."""
     pb = problem_for("paper-lo")
-    z0, P, cold = _start(pb)
+    z0, P, cold = pb.start()
     solver = IpoptSolver(TIGHT)
     r1 = solver.solve(pb.ocp, z0, P, Scalarization((1.0, 0.0)), cold)
     delta = pb.scenario.lo_delta(r1.J[0])
@@ -101,7 +94,7 @@ def test_kkt_check_rejects_a_point_that_leaves_the_objective_bound_slack():
 def test_kkt_check_can_fail():
     """The residual is not trivially small: a perturbed solution fails it."""
     pb = problem_for("paper-ws")
-    z0, P, cold = _start(pb)
+    z0, P, cold = pb.start()
     ws = Scalarization((0.7, 0.3))
     r = IpoptSolver(TIGHT).solve(pb.ocp, z0, P, ws, cold)
     U = r.U.copy()
@@ -145,7 +138,7 @@ def test_theorem1_inactive_case():
 
 def test_nan_state_is_a_failure_status_not_an_exception():
     pb = problem_for("paper-ws")
-    z0, P, cold = _start(pb)
+    z0, P, cold = pb.start()
     z0 = z0.copy()
     z0[1] = np.nan
     r = IpoptSolver().solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)
@@ -154,7 +147,7 @@ def test_nan_state_is_a_failure_status_not_an_exception():
 
 def test_infeasible_bound_is_a_failure_status():
     pb = problem_for("paper-lo")
-    z0, P, cold = _start(pb)
+    z0, P, cold = pb.start()
     solver = IpoptSolver({"max_iter": 100})
     r1 = solver.solve(pb.ocp, z0, P, Scalarization((1.0, 0.0)), cold)
     r = solver.solve(pb.ocp, z0, P, Scalarization((0.0, 1.0), ((0, 0.5 * r1.J[0]),)), Guess(r1.Z, r1.U))

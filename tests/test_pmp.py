@@ -16,13 +16,6 @@ from tests.helpers import problem_for
 TIGHT = {"tol": 1e-10}
 
 
-def _start(pb):
-    xi = pb.initial_xi()
-    z0 = pb.augment(xi, 0.0)
-    P = pb.stage_parameters(xi[6])
-    return xi, z0, P, pb.cold_start(z0, P)
-
-
 def _barrier_nlp(ocp, z0, P, weights, gamma, U0):
     """min Σ c_i J_i − γ Σ_k Σ_j (log(u − lb) + log(ub − u)) s.t. the dynamics, by IPOPT without bounds.
 
@@ -47,7 +40,8 @@ def _barrier_nlp(ocp, z0, P, weights, gamma, U0):
 @pytest.fixture(scope="module")
 def ws():
     pb = problem_for("paper-ws")
-    xi, z0, P, cold = _start(pb)
+    xi = pb.initial_xi()
+    z0, P, cold = pb.start(xi)
     a = pb.logistic_alpha(xi)
     scal = Scalarization((a, 1 - a))
     exact = IpoptSolver(TIGHT).solve(pb.ocp, z0, P, scal, cold)
@@ -131,7 +125,7 @@ def test_cgmres_update_with_a_full_krylov_space_is_the_newton_step(ws):
 
 def test_lo_multiplier_agrees_with_ipopt_up_to_the_barrier_bias():
     pb = problem_for("paper-lo")
-    _, z0, P, cold = _start(pb)
+    z0, P, cold = pb.start()
     ipopt, pmp = IpoptSolver(TIGHT), PMPSolver({})
     stage1 = Scalarization((1.0, 0.0))
     r1 = ipopt.solve(pb.ocp, z0, P, stage1, cold)
@@ -160,7 +154,7 @@ def test_bad_options_name_the_key(options, key):
 @pytest.mark.parametrize("name", ["pmp-newton", "pmp-cgmres"])
 def test_nan_state_is_a_failure_status(name):
     pb = problem_for("paper-ws")
-    _, z0, P, cold = _start(pb)
+    z0, P, cold = pb.start()
     z0 = z0.copy()
     z0[1] = np.nan
     r = make_solver(name).solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)
@@ -172,6 +166,6 @@ def test_state_bounds_are_unsupported():
 
     pb = problem_for("paper-ws")
     pb = problem_for("paper-ws", conventions=replace(pb.scenario.conventions, path_dynamics="second-order"))
-    _, z0, P, cold = _start(pb)
+    z0, P, cold = pb.start()
     r = PMPSolver({}).solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)
     assert not r.success and r.status == "unsupported: state bounds"

@@ -17,13 +17,6 @@ TIGHT = {"tol": 1e-10}
 NATIVE = ["clarabel", "piqp"]
 
 
-def _start(pb):
-    xi = pb.initial_xi()
-    z0 = pb.augment(xi, 0.0)
-    P = pb.stage_parameters(xi[6])
-    return z0, P, pb.cold_start(z0, P)
-
-
 def _rel(a, b):
     return float(np.max(np.abs(a - b)) / max(1.0, np.max(np.abs(b))))
 
@@ -36,7 +29,7 @@ def reference():
     def get(name):
         if name not in cache:
             pb = problem_for(name)
-            z0, P, cold = _start(pb)
+            z0, P, cold = pb.start()
             ipopt = IpoptSolver(TIGHT)
             a = pb.logistic_alpha(z0[:7])
             ws = Scalarization((a, 1 - a))
@@ -167,7 +160,7 @@ def test_rti_mode_is_one_qp_per_step():
 
 def test_cold_start_n80_converges_to_ipopts_solution():
     pb = problem_for("paper-ws", horizon=80)
-    z0, P, cold = _start(pb)
+    z0, P, cold = pb.start()
     ws = Scalarization((0.5, 0.5))
     r = IpoptSolver(TIGHT).solve(pb.ocp, z0, P, ws, cold)
     s = SQPSolver(TIGHT).solve(pb.ocp, z0, P, ws, cold)
@@ -178,7 +171,7 @@ def test_cold_start_n80_converges_to_ipopts_solution():
 def test_cold_start_n160_converges_to_a_kkt_point():
     """At N = 160 SQP and IPOPT reach different local minima from the cold start (SQP's is cheaper)."""
     pb = problem_for("paper-ws", horizon=160)
-    z0, P, cold = _start(pb)
+    z0, P, cold = pb.start()
     ws = Scalarization((0.5, 0.5))
     s = SQPSolver(TIGHT).solve(pb.ocp, z0, P, ws, cold)
     assert s.success, s.status
@@ -193,7 +186,7 @@ def test_cold_start_n160_converges_to_a_kkt_point():
 @pytest.mark.parametrize("qp", NATIVE)
 def test_nan_state_is_a_failure_status(qp):
     pb = problem_for("paper-ws")
-    z0, P, cold = _start(pb)
+    z0, P, cold = pb.start()
     z0 = z0.copy()
     z0[1] = np.nan
     r = SQPSolver({}, qp=qp).solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)
