@@ -1,4 +1,4 @@
-"""The claims of Section VI as measurements on closed-loop logs (NOTES.md, "Claims").
+"""The claims of Section VI as measurements on closed-loop logs (docs/paper.md, "Claims of Section VI").
 
 Every threshold is stated here and printed next to each verdict.
 """

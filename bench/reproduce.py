@@ -31,7 +31,7 @@ from problems.mompc import build_problem
 from problems.scenario import DEFAULT_EPSILON_REL, Scenario, parse_scenario
 from solvers import make_solver
 
-# β of Fig. 1 is not printed (NOTES.md, item 5): a decade either side of Fig. 2's β = 1.
+# β of Fig. 1 is not printed (docs/paper.md, item 5): a decade either side of Fig. 2's β = 1.
 BETAS = (0.1, 1.0, 10.0)
 LO_EPSILON_REL = (DEFAULT_EPSILON_REL, 0.1, 1.0)
 LO_EPSILON_ABS = 100.0  # an absolute ε: unlike a relative one it does not vanish with J1*

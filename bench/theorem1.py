@@ -1,7 +1,7 @@
 """Theorem 1 (WS/LO dual-weight equivalence), checked at one state, for any backend.
 
 Solve LO stage 1 (18a) for J1*, stage 2 (22) with δ = J1* + ε, take ν, set α = ν/(1+ν)
-(ᾱ = α/(1−α) = ν, NOTES.md item 10). Then (a) the KKT residual (23) of WS (21) at the LO
+(ᾱ = α/(1−α) = ν, docs/paper.md, item 10). Then (a) the KKT residual (23) of WS (21) at the LO
 point, computed from the problem (bench.kkt); (b) WS warm-started at the LO point; (c) WS
 from a cold start, which on the nonconvex problem may land at another local minimum.
 

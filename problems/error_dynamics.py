@@ -102,7 +102,7 @@ def error_control(scenario: Scenario, xi: ca.SX, omega: ca.SX) -> ca.SX:
 
 
 def printed_error_control(vehicle: Vehicle, path: Path, z: ca.SX, omega: ca.SX) -> ca.SX:
-    """τ̃ as printed in (35), with p_v = ṗ_v = 0 (9b) and M_ṙ for the printed M_v̇ of τ̃_3 (NOTES.md, item 1)."""
+    """τ̃ as printed in (35), with p_v = ṗ_v = 0 (9b) and M_ṙ for the printed M_v̇ of τ̃_3 (docs/paper.md, item 1)."""
     V = vehicle
     _, _, pt, ut, vt, rt, s, sdot = ca.vertsplit(z)
     s_, sd_, sdd_ = ca.SX.sym("s"), ca.SX.sym("sd"), ca.SX.sym("sdd")

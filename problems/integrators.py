@@ -1,4 +1,4 @@
-"""Discretisations h of the continuous-time augmented model (NOTES.md, item 3).
+"""Discretisations h of the continuous-time augmented model (docs/paper.md, item 3).
 
 The paper leaves f_d unspecified. Every backend solves the discrete-time problem
 built with one of these maps, so their answers are comparable number for number.

@@ -1,6 +1,6 @@
 """The ZPE manifold (9a)-(9b), the speed assignment (40) and the manifold's inverse dynamics (37).
 
-All derivatives of the path come by AD (NOTES.md, item 8: the printed formulas
+All derivatives of the path come by AD (docs/paper.md, item 8: the printed formulas
 for ṗ_u and ṗ_r are garbled, so none is copied).
 """
 

@@ -166,7 +166,7 @@ def build_problem(scenario: Scenario) -> MOMPCProblem:
         sddot = u[3]
     else:
         z_next = ca.vertcat(xi_next, u[3])
-        # J1's reference pairs ξ_k with v_s,k (0..N-1) or v_s,k−1 (1..N); ξ_N with v_s,N−1 (NOTES.md, item 6).
+        # J1's reference pairs ξ_k with v_s,k (0..N-1) or v_s,k−1 (1..N); ξ_N with v_s,N−1 (docs/paper.md, item 6).
         sdot_stage = u[3] if conv.stage_range == "0..N-1" else z[n_xi]
         sdot_terminal = z[n_xi]
         sddot = 0

@@ -36,9 +36,9 @@ class Objective:
     terminal_weight: np.ndarray  # (nr_N,)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class OCP:
-    """Dimensions, dynamics, objectives and bounds of one horizon."""
+    """Dimensions, dynamics, objectives and bounds of one horizon (hashed by identity: caches key on it)."""
 
     N: int
     dynamics: ca.Function  # (z, u) -> z_next

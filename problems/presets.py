@@ -1,6 +1,6 @@
-"""Weight presets of Section VI and the two convention presets (NOTES.md).
+"""Weight presets of Section VI and the two convention presets (docs/paper.md).
 
-State ξ = (x, y, ψ, u, v, r, s), input ω = (F_u, F_v, F_r, v_s) (NOTES.md, item 6).
+State ξ = (x, y, ψ, u, v, r, s), input ω = (F_u, F_v, F_r, v_s) (docs/paper.md, item 6).
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ DEFAULT_WEIGHTS = {"ws": "paper-ws", "lo": "paper-lo"}
 class Conventions:
     """The switches on which the paper's text and the authors' code differ.
 
-    integrator       "rk4" | "euler"                 the discretisation h (NOTES.md, item 3)
+    integrator       "rk4" | "euler"                 the discretisation h (docs/paper.md, item 3)
     input_reference  "none" | "feedforward"          penalise ‖ω‖_R (text) or ‖ω − ω_ref‖_R (code)
     stage_range      "0..N-1" | "1..N"               which predicted states carry the stage cost
     speed_reference  "restart" | "clock"             s_r,0 = s(t) at every step, or s_r on its own clock

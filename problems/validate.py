@@ -32,6 +32,18 @@ def number(key: str, value: Any, *, positive: bool = False, nonneg: bool = False
     return value
 
 
+TOLERANCE_RANGE = (1e-14, 1e-2)  # a solver tolerance outside it is either unattainable or no solve at all
+
+
+def tolerance(key: str, value: Any) -> float:
+    """A solver tolerance in TOLERANCE_RANGE."""
+    value = number(key, value, positive=True)
+    lo, hi = TOLERANCE_RANGE
+    if not lo <= value <= hi:
+        raise ScenarioError(key, f"must lie in [{lo:g}, {hi:g}], got {value:g}")
+    return value
+
+
 def vector(key: str, value: Any, n: int, **kw: bool) -> tuple[float, ...]:
     """A list of exactly n numbers."""
     if not isinstance(value, (list, tuple)) or len(value) != n:

@@ -1,6 +1,6 @@
 """The Falcon 3-DOF vehicle model, equations (1)-(2) of the paper.
 
-Erratum (NOTES.md, item 1): the third line of (2) prints the denominators as
+Erratum (docs/paper.md, item 1): the third line of (2) prints the denominators as
 ``M_v̇``; the yaw inertia ``M_ṙ`` is meant (as in (35)), and it is used here.
 """
 

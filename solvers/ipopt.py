@@ -11,50 +11,43 @@ cold/warm start, built once and reused across closed-loop steps.
 from __future__ import annotations
 
 import time
-from typing import Any, Callable
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 
-from problems.errors import ScenarioError
 from problems.ocp import OCP, Guess, Scalarization
-from problems.validate import choice, flag, integer, number
+from problems.validate import choice, flag, integer, tolerance
+from solvers.compiled import per_ocp
+from solvers.options import Options, option
+from solvers.registry import Backend, Capabilities, register
 from solvers.result import SolveResult
 
 
-# option: (default, check); every check raises ScenarioError naming solver.<option>
-OPTIONS: dict[str, tuple[Any, Callable[[str, Any], Any]]] = {
-    "tol": (1e-8, lambda k, v: number(k, v, positive=True)),  # IPOPT's overall (scaled) KKT tolerance
-    "max_iter": (200, lambda k, v: integer(k, v, 0, 100_000)),
-    "acceptable_tol": (1e-6, lambda k, v: number(k, v, positive=True)),
-    "acceptable_iter": (15, lambda k, v: integer(k, v, 0, 100_000)),
-    "mu_strategy": ("monotone", lambda k, v: choice(k, v, ("monotone", "adaptive"))),
-    "linear_solver": ("mumps", lambda k, v: choice(k, v, ("mumps",))),  # the one CasADi's wheels ship
-    "nlp_scaling_method": ("gradient-based", lambda k, v: choice(k, v, ("gradient-based", "none"))),
-    "warm_start": (True, flag),  # the previous solution's multipliers and a small initial μ
-}
+@dataclass(frozen=True)
+class IpoptOptions(Options):
+    tol: float = option(1e-8, tolerance, "IPOPT's overall (scaled) KKT tolerance")
+    max_iter: int = option(200, lambda k, v: integer(k, v, 0, 100_000), "iteration limit")
+    acceptable_tol: float = option(1e-6, tolerance, "IPOPT's acceptable tolerance")
+    acceptable_iter: int = option(15, lambda k, v: integer(k, v, 0, 100_000), "acceptable iterates before stopping")
+    mu_strategy: str = option("monotone", lambda k, v: choice(k, v, ("monotone", "adaptive")), "barrier update")
+    linear_solver: str = option("mumps", lambda k, v: choice(k, v, ("mumps",)), "the one CasADi's wheels ship")
+    nlp_scaling_method: str = option("gradient-based", lambda k, v: choice(k, v, ("gradient-based", "none")),
+                                     "IPOPT's problem scaling")
+    warm_start: bool = option(True, flag, "the previous solution's multipliers and a small initial barrier")
 
 
 class IpoptSolver:
     """The reference backend."""
 
-    name = "ipopt"
-
-    def __init__(self, options: dict[str, Any] | None = None) -> None:
-        self.options = {key: default for key, (default, _) in OPTIONS.items()}
-        for key, value in (options or {}).items():
-            if key not in OPTIONS:
-                raise ScenarioError(f"solver.{key}", f"unknown option for ipopt (known: {', '.join(OPTIONS)})")
-            self.options[key] = OPTIONS[key][1](f"solver.{key}", value)
-        self._cache: dict[tuple, tuple] = {}
+    def __init__(self, name: str, options: IpoptOptions) -> None:
+        self.name = name
+        self.options = options.as_dict()
 
     # -- construction ---------------------------------------------------------------
     def _nlp(self, ocp: OCP, bounded: tuple[int, ...], warm: bool) -> tuple:
-        key = (id(ocp), bounded, warm)
-        if key not in self._cache:
-            # The OCP is kept in the entry so that its id is not reused while cached.
-            self._cache[key] = (ocp, *self._build(ocp, bounded, warm))
-        return self._cache[key][1:]
+        key = ("ipopt", tuple(sorted(self.options.items())), bounded, warm)
+        return per_ocp(ocp, key, lambda: self._build(ocp, bounded, warm))
 
     def _build(self, ocp: OCP, bounded: tuple[int, ...], warm: bool) -> tuple:
         N, nx, nu = ocp.N, ocp.nx, ocp.nu
@@ -171,3 +164,14 @@ def _unpack(w: np.ndarray, N: int, nx: int, nu: int) -> tuple[np.ndarray, np.nda
     Z = np.array([w[k * stride : k * stride + nx] for k in range(N + 1)])
     U = np.array([w[k * stride + nx : (k + 1) * stride] for k in range(N)])
     return Z, U
+
+
+register(Backend(
+    name="ipopt",
+    method="interior point (CasADi nlpsol), multiple shooting, exact Hessian",
+    options=IpoptOptions,
+    factory=IpoptSolver,
+    capabilities=Capabilities(objective_bounds=True, state_bounds=True, multipliers=True, rti=False),
+    agreement_tol=1e-6,
+    reference_options={"tol": 1e-10},  # the reference: IPOPT at tight tolerance
+))

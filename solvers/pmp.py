@@ -78,15 +78,18 @@ from __future__ import annotations
 import os
 import tempfile
 import time
-from typing import Any, Callable
+from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
 
 from problems.errors import ScenarioError
 from problems.ocp import OCP, Guess, Scalarization
-from problems.validate import flag, integer, number
+from problems.validate import flag, integer, number, tolerance
 from solvers.cgmres import continuation_update
+from solvers.options import Options, option
+from solvers.registry import Backend, Capabilities, Stat, register
 from solvers.result import SolveResult
 
 
@@ -104,21 +107,21 @@ def _below_one(key: str, value: Any) -> float:
     return value
 
 
-# option: (default, check); every check raises ScenarioError naming solver.<option>
-OPTIONS: dict[str, tuple[Any, Callable[[str, Any], Any]]] = {
-    "gamma": (1e-4, lambda k, v: number(k, v, positive=True)),  # barrier weight γ, as in the paper
-    "tol": (1e-8, lambda k, v: number(k, v, positive=True)),  # ‖H_ω‖∞ ≤ tol·max(1, ‖∇f‖∞) at the start
-    "max_iter": (100, lambda k, v: integer(k, v, 1, 100_000)),  # Newton iterations per barrier level
-    "gamma_init": (1.0, lambda k, v: number(k, v, positive=True)),  # first barrier level from a cold start
-    "gamma_factor": (0.1, lambda k, v: _below_one(k, v)),  # barrier level decrease, in (0, 1)
-    "zeta_dt": (1.0, _unit_interval),  # C/GMRES: ζΔt
-    "fd_step": (1e-6, lambda k, v: number(k, v, positive=True)),  # C/GMRES: h
-    "krylov_dim": (15, lambda k, v: integer(k, v, 1, 1000)),  # C/GMRES: Krylov dimension
-    "jit": (True, flag),  # C/GMRES: compile the update to C (CasADi's virtual machine without a compiler)
-    "al_rho": (1e-2, lambda k, v: number(k, v, positive=True)),  # initial AL penalty ρ (×10 on slow progress)
-    "al_tol": (1e-9, lambda k, v: number(k, v, positive=True)),
-    "al_max_outer": (100, lambda k, v: integer(k, v, 1, 100_000)),
-}
+@dataclass(frozen=True)
+class PMPOptions(Options):
+    gamma: float = option(1e-4, lambda k, v: number(k, v, positive=True), "barrier weight γ, as in the paper")
+    tol: float = option(1e-8, tolerance, "‖H_ω‖∞ ≤ tol·max(1, ‖∇f‖∞) at the start")
+    max_iter: int = option(100, lambda k, v: integer(k, v, 1, 100_000), "Newton iterations per barrier level")
+    gamma_init: float = option(1.0, lambda k, v: number(k, v, positive=True), "first barrier level from a cold start")
+    gamma_factor: float = option(0.1, _below_one, "barrier level decrease, in (0, 1)")
+    zeta_dt: float = option(1.0, _unit_interval, "C/GMRES: ζΔt, in (0, 1]")
+    fd_step: float = option(1e-6, lambda k, v: number(k, v, positive=True), "C/GMRES: difference step h")
+    krylov_dim: int = option(15, lambda k, v: integer(k, v, 1, 1000), "C/GMRES: Krylov dimension")
+    jit: bool = option(True, flag, "C/GMRES: compile the update to C (the virtual machine without a compiler)")
+    al_rho: float = option(1e-2, lambda k, v: number(k, v, positive=True), "initial AL penalty ρ (×10 on slow progress)")
+    al_tol: float = option(1e-9, tolerance, "AL stopping tolerance on the objective bounds")
+    al_max_outer: int = option(100, lambda k, v: integer(k, v, 1, 100_000), "AL outer iterations")
+
 
 FRACTION_TO_BOUNDARY = 0.995  # a step may close at most this fraction of the gap to a bound
 ARMIJO = 1e-4
@@ -130,16 +133,12 @@ PUSH = 1e-2  # a guess on or beyond a bound starts this far inside (relative to 
 class PMPSolver:
     """PMP shooting: Newton or C/GMRES on the stationarity conditions (17e)."""
 
-    def __init__(self, options: dict[str, Any] | None = None, method: str = "newton") -> None:
+    def __init__(self, name: str, options: PMPOptions, method: str = "newton") -> None:
         if method not in ("newton", "cgmres"):
             raise ScenarioError("solver", f"unknown PMP method {method!r} (known: newton, cgmres)")
         self.method = method
-        self.name = f"pmp-{method}"
-        self.options = {key: default for key, (default, _) in OPTIONS.items()}
-        for key, value in (options or {}).items():
-            if key not in OPTIONS:
-                raise ScenarioError(f"solver.{key}", f"unknown option for {self.name} (known: {', '.join(OPTIONS)})")
-            self.options[key] = OPTIONS[key][1](f"solver.{key}", value)
+        self.name = name
+        self.options = options.as_dict()
         self._cache: dict[tuple, tuple] = {}
         self._previous: dict[tuple, tuple] = {}  # C/GMRES: (F_{t−1}, preconditioner diagonal), per problem
 
@@ -517,3 +516,21 @@ def _descent_direction(Jac: np.ndarray, F: np.ndarray) -> np.ndarray:
         except np.linalg.LinAlgError:
             shift = 1e-8 * scale if shift == 0.0 else 10.0 * shift
     return -np.linalg.solve(L.T, np.linalg.solve(L, F))
+
+
+_PMP_CAPABILITIES = Capabilities(objective_bounds=True, state_bounds=False, multipliers=True, rti=False)
+_BARRIER = "solves the log-barrier approximation (17) with γ = 1e-4: objective O(γ) above the exact problem's"
+STATS = {"stationarity": Stat("-", "‖H_ω‖∞ at the returned U (γ as solved)"), "gamma": Stat("-", "barrier weight γ")}
+register(Backend(
+    name="pmp-newton", method="barrier PMP (17): exact discrete adjoint, Newton on H_ω = 0 with a line search",
+    options=PMPOptions, factory=lambda name, options: PMPSolver(name, options, "newton"),
+    capabilities=_PMP_CAPABILITIES, agreement_tol=1e-3, approximate=_BARRIER, stats=STATS,
+))
+register(Backend(
+    name="pmp-cgmres", method="C/GMRES (Ohtsuka) on the same equations: one continuation update per step",
+    options=PMPOptions, factory=lambda name, options: PMPSolver(name, options, "cgmres"),
+    capabilities=_PMP_CAPABILITIES, agreement_tol=1e-3,
+    approximate=_BARRIER + "; one continuation update per step, not converged",
+    stats={**STATS, "gmres_iterations": Stat("-", "Krylov dimension used (fixed)"),
+           "gmres_residual": Stat("-", "‖b − F_U ΔU‖ GMRES reached")},
+))

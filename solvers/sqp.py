@@ -32,33 +32,36 @@ from scipy.linalg.lapack import dposv as _dposv
 
 from problems.errors import ScenarioError
 from problems.ocp import OCP, Guess, Scalarization
-from problems.validate import choice, flag, integer, number
+from problems.validate import choice, flag, integer, number, tolerance
 from solvers.qp import QPData, QPStructure, make_qp
+from solvers.options import Options, option
+from solvers.registry import Backend, Capabilities, Stat, Variant, register
 from solvers.result import SolveResult
 
 QP_KINDS = ("clarabel", "piqp", "cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp")
 CONE_KINDS = ("clarabel", "cvxpy-clarabel")  # QP solvers that take a second-order cone
 
-OPTIONS: dict[str, tuple[Any, Callable[[str, Any], Any]]] = {
-    "mode": ("converged", lambda k, v: choice(k, v, ("converged", "rti"))),
-    "tol": (1e-8, lambda k, v: number(k, v, positive=True)),  # KKT residual, as the IPOPT backend's tol
-    "max_iter": (100, lambda k, v: integer(k, v, 1, 100_000)),
-    # As IPOPT's: this many consecutive iterates below acceptable_tol end as "acceptable" (a success),
-    # and so does a line search that fails below it (the merit cannot tell such steps apart).
-    "acceptable_tol": (1e-6, lambda k, v: number(k, v, positive=True)),
-    "acceptable_iter": (15, lambda k, v: integer(k, v, 0, 100_000)),
-    "hessian": ("auto", lambda k, v: choice(k, v, ("auto", "exact", "gauss-newton"))),  # auto: exact, GN in rti
-    "convexify": ("mirror", lambda k, v: choice(k, v, ("mirror", "clip"))),
-    "globalization": ("filter", lambda k, v: choice(k, v, ("filter", "l1-merit"))),
-    "min_eig": (1e-8, lambda k, v: number(k, v, positive=True)),  # floor of the convexified eigenvalues
-    "objective_bound": ("auto", lambda k, v: choice(k, v, ("auto", "cone", "linear"))),  # auto: cone if the QP has one
-    # With a cone (exact Hessian): the KKT residual below which the linearised bound takes over.
-    "cone_switch": (1e-3, lambda k, v: number(k, v, nonneg=True)),
-    "qp_tol": (0.0, lambda k, v: number(k, v, nonneg=True)),  # 0: tol/10 within [1e-10, 1e-9]
-    # Compile the derivative functions to C (a C compiler on the path; seconds per OCP structure).
-    "jit": (False, flag),
-    "qp_max_iter": (200, lambda k, v: integer(k, v, 1, 100_000)),
-}
+@dataclass(frozen=True)
+class SQPOptions(Options):
+    mode: str = option("converged", lambda k, v: choice(k, v, ("converged", "rti")),
+                       "converged SQP, or one Gauss-Newton QP per step (real-time iteration)")
+    tol: float = option(1e-8, tolerance, "KKT residual, scaled as IPOPT's")
+    max_iter: int = option(100, lambda k, v: integer(k, v, 1, 100_000), "iteration limit")
+    acceptable_tol: float = option(1e-6, tolerance, "as IPOPT's: acceptable_iter iterates below it end as success")
+    acceptable_iter: int = option(15, lambda k, v: integer(k, v, 0, 100_000), "see acceptable_tol")
+    hessian: str = option("auto", lambda k, v: choice(k, v, ("auto", "exact", "gauss-newton")),
+                          "auto: exact, Gauss-Newton in rti")
+    convexify: str = option("mirror", lambda k, v: choice(k, v, ("mirror", "clip")), "block fallback")
+    globalization: str = option("filter", lambda k, v: choice(k, v, ("filter", "l1-merit")), "line search")
+    min_eig: float = option(1e-8, lambda k, v: number(k, v, positive=True), "floor of the convexified eigenvalues")
+    objective_bound: str = option("auto", lambda k, v: choice(k, v, ("auto", "cone", "linear")),
+                                  "J_j ≤ δ_j as a cone (auto: where the QP solver has one) or linearised")
+    cone_switch: float = option(1e-3, lambda k, v: number(k, v, nonneg=True),
+                                "KKT residual below which the linearised bound replaces the cone")
+    qp_tol: float = option(0.0, lambda k, v: number(k, v, nonneg=True), "0: tol/10 within [1e-10, 1e-9]")
+    jit: bool = option(False, flag, "compile the derivative functions to C (cached on disk)")
+    qp_max_iter: int = option(200, lambda k, v: integer(k, v, 1, 100_000), "QP iteration limit")
+
 
 S_MAX = 100.0  # IPOPT's s_max in the scaling of the dual residual
 
@@ -279,16 +282,12 @@ def _riccati_convexify(H: np.ndarray, HN: np.ndarray, A: np.ndarray, B: np.ndarr
 class SQPSolver:
     """SQP backend; ``qp`` picks the subproblem solver (see solvers/qp.py)."""
 
-    def __init__(self, options: dict[str, Any] | None = None, qp: str = "clarabel") -> None:
+    def __init__(self, name: str, options: SQPOptions, qp: str = "clarabel") -> None:
         if qp not in QP_KINDS:
             raise ScenarioError("solver", f"unknown QP solver {qp!r} (known: {', '.join(QP_KINDS)})")
         self.qp_kind = qp
-        self.name = f"sqp-{qp}"
-        self.options = {key: default for key, (default, _) in OPTIONS.items()}
-        for key, value in (options or {}).items():
-            if key not in OPTIONS:
-                raise ScenarioError(f"solver.{key}", f"unknown option for {self.name} (known: {', '.join(OPTIONS)})")
-            self.options[key] = OPTIONS[key][1](f"solver.{key}", value)
+        self.name = name
+        self.options = options.as_dict()
         if self.options["objective_bound"] == "cone" and qp not in CONE_KINDS:
             raise ScenarioError("solver.objective_bound", f"{qp} takes no second-order cone: use 'linear'")
         hess = self.options["hessian"]
@@ -677,3 +676,36 @@ def _line_search(model, w, d, P, x0, c, bounded, delta, ev, q, mu, history):
             return alpha, history
         alpha *= 0.5
     return None, history
+
+
+STATS = {
+    "qp_s": Stat("s", "time inside the QP solver"),
+    "eval_s": Stat("s", "time evaluating functions and derivatives (line search included)"),
+    "convexify_s": Stat("s", "time making the Hessian blocks convex"),
+    "overhead_s": Stat("s", "the rest of the solve: Python between the calls"),
+    "kkt": Stat("-", "KKT residual at the returned iterate, scaled as IPOPT's"),
+    "build_s": Stat("s", "time building functions and QP patterns (first solve of a problem only)"),
+    "convexified_stages": Stat("-", "iterations whose Hessian needed a change to be convex"),
+}
+RTI = Variant("rti", {"mode": "rti"}, closed_loop_only=True,
+              approximate="one Gauss-Newton QP per step from the shifted plan: not a converged solve")
+_SQP_CAPABILITIES = Capabilities(objective_bounds=True, state_bounds=True, multipliers=True, rti=True)
+
+for _qp, _method, _extra in (
+    ("clarabel", "SQP, exact Hessian convexified, filter line search; QPs by Clarabel's native API", {}),
+    ("piqp", "SQP, exact Hessian convexified, filter line search; QPs by PIQP's native sparse API", {}),
+    ("cvxpy-clarabel", "the same SQP, QPs through cvxpy (DPP, built once) to Clarabel", {}),
+    ("cvxpy-piqp", "the same SQP, QPs through cvxpy (DPP, built once) to PIQP", {}),
+    ("cvxpy-osqp", "the same SQP, QPs through cvxpy to OSQP (ADMM)",
+     {"agreement_tol": 1e-4, "default": False, "requires": ("osqp",),
+      "not_default": "OSQP fails the SQP subproblems at its iteration limit (measured: 20 of 20 steps, ~1 s each)"}),
+):
+    register(Backend(
+        name=f"sqp-{_qp}", method=_method, options=SQPOptions,
+        factory=lambda name, options, qp=_qp: SQPSolver(name, options, qp),
+        capabilities=_SQP_CAPABILITIES, stats=STATS,
+        # The RTI variant is compared for the native QP interfaces; through cvxpy it would add only
+        # the modelling layer's overhead, which the converged cvxpy runs already show.
+        variants=(RTI,) if _qp in ("clarabel", "piqp") else (),
+        **{"requires": (_qp.removeprefix("cvxpy-"),) if _qp.startswith("cvxpy-") else (_qp,), **_extra},
+    ))
