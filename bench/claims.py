@@ -10,10 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bench.closed_loop import ClosedLoopLog
-from bench.metrics import (
-    BOUND_TOL, CONVERGED_M, MONOTONE_RTOL, SURGE_TOL_MPS, convergence_time, increases, integrated_path_error,
-    mean_surge_last,
-)
+from bench.metrics import BOUND_TOL, CONVERGED_M, MONOTONE_RTOL, SURGE_TOL_MPS, monotonicity
 
 PERPENDICULAR_DEG = 60.0  # "almost perpendicular": approach angle at least this [deg]
 APPROACH_WINDOW_S = 1.0  # the "early on" window for the approach angle [s]
@@ -60,15 +57,16 @@ class Claim:
 def ws_claims(logs: dict[float, ClosedLoopLog], conventions: str) -> list[Claim]:
     """The WS claims of Section VI-A from one run per β (β = 1 among them)."""
     betas = sorted(logs)
-    conv = {b: convergence_time(logs[b], CONVERGED_M) for b in betas}
+    metrics = {b: logs[b].metrics() for b in betas}
+    conv = {b: metrics[b]["convergence_time_s"] for b in betas}
     angles = {b: approach_angle_deg(logs[b]) for b in betas}
     fmt_t = lambda t: "never" if t is None else f"{t:.1f} s"
     b1 = logs[1.0]
-    surge = mean_surge_last(b1)
+    surge = metrics[1.0]["mean_surge_last_5s"]
     u_ref = b1.problem.scenario.u_ref
     viol = bound_violation(b1)
     times = [conv[b] for b in betas]
-    iae = [integrated_path_error(logs[b]) for b in betas]
+    iae = [metrics[b]["integrated_path_error"] for b in betas]
     faster = all(a > b for a, b in zip(iae, iae[1:]))
     return [
         Claim("WS: converges to the path for all three β", conventions,
@@ -91,11 +89,13 @@ def ws_claims(logs: dict[float, ClosedLoopLog], conventions: str) -> list[Claim]
 
 def lo_claims(log: ClosedLoopLog, conventions: str) -> list[Claim]:
     """The LO claims of Section VI-B."""
-    t_conv = convergence_time(log, CONVERGED_M)
+    m = log.metrics()
+    t_conv = m["convergence_time_s"]
     angle = approach_angle_deg(log)
-    surge = mean_surge_last(log)
+    surge = m["mean_surge_last_5s"]
     u_ref = log.problem.scenario.u_ref
-    n_inc, worst = increases(log.column("J1_star")[:-1])
+    mono = monotonicity(log.column("J1_star")[:-1])
+    n_inc, worst = mono.violations, mono.largest_relative_increase
     J2 = log.column("J2")[:-1]
     k_max = int(np.nanargmax(J2))
     rises_then_falls = 0 < k_max < len(J2) - 1 and J2[k_max] > J2[0] and J2[-1] < J2[k_max]
@@ -108,7 +108,7 @@ def lo_claims(log: ClosedLoopLog, conventions: str) -> list[Claim]:
               f"|ū − u_r| ≤ {SURGE_TOL_MPS} m/s, u_r = {u_ref:g}", abs(surge - u_ref) <= SURGE_TOL_MPS),
         Claim("LO: J1* decreases monotonically", conventions,
               f"{n_inc} increases in {len(J2) - 1} steps" + (f", largest +{100 * worst:.2g}%" if n_inc else ""),
-              f"no step with J1*_k+1 > J1*_k (1 + {MONOTONE_RTOL:g}) + 1e-9", n_inc == 0),
+              f"no step with J1*_k+1 > J1*_k + {MONOTONE_RTOL:g}·max(1, |J1*_k|)", n_inc == 0),
         Claim("LO: J2* rises first, then falls", conventions,
               f"J2*(0) = {J2[0]:.4g}, max {J2[k_max]:.4g} at t = {log.rows[k_max]['t']:.1f} s, J2*(end) = {J2[-1]:.3g}",
               "maximum after t = 0 and above J2*(0), and the final value below it", bool(rises_then_falls)),

@@ -23,19 +23,21 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _setup(args: argparse.Namespace):
-    from problems.mompc import build_problem
+    """(scenario, problem, configuration, solver) of a scenario file or built-in name and a --solver label."""
+    from problems.build import build_problem
     from problems.scenario import load_scenario
-    from solvers import make_solver
+    from solvers import configuration
 
     scenario = load_scenario(args.scenario)
-    solver = make_solver(args.solver, scenario.solver_options)
-    return scenario, build_problem(scenario), solver
+    config = configuration(args.solver)
+    solver = config.make(scenario.solver_options)
+    return scenario, build_problem(scenario), config, solver
 
 
 def cmd_solve(args: argparse.Namespace) -> int:
     from bench.controller import MOMPCController
 
-    scenario, problem, solver = _setup(args)
+    scenario, problem, _, solver = _setup(args)
     xi = problem.initial_xi()
     d = MOMPCController(problem, solver).decide(xi, 0.0, xi[6])
     s_r, sdot_r = d.P[:, 0], d.P[:, 1]
@@ -64,10 +66,10 @@ def cmd_solve(args: argparse.Namespace) -> int:
 
 
 def _all() -> list[str]:
-    """What ``--solver all`` means: the default comparison's backends (bench/backends.py)."""
-    from bench.backends import configurations
+    """What ``--solver all`` means: the default comparison's converged configurations."""
+    from solvers import configurations
 
-    return list(dict.fromkeys(c.solver for c in configurations()))
+    return [c.label for c in configurations() if not c.closed_loop_only]
 
 
 def _output_dir(value: str, probe: str) -> Path:
@@ -87,12 +89,12 @@ def _output_dir(value: str, probe: str) -> Path:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from bench.closed_loop import run_closed_loop, stderr_progress, write_run
 
-    scenario, problem, solver = _setup(args)
+    scenario, problem, config, solver = _setup(args)
     out = _output_dir(args.out, "trajectory.csv")
     print(f"simulating {scenario.name}: {scenario.formulation}, {scenario.conventions_name} conventions, "
           f"{scenario.steps} steps with {args.solver}", file=sys.stderr)
     log = run_closed_loop(problem, solver, progress=stderr_progress(scenario.name))
-    summary = write_run(log, out)
+    summary = write_run(log, out, config.record(scenario.solver_options))
     print(dumps(summary, indent=2))
     return 0
 
@@ -101,13 +103,14 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from bench.reproduce import PAPER_DT, reproduce
     from problems.scenario import MAX_STEPS
     from problems.validate import number
-    from solvers import make_solver
+    from solvers import configuration, reference
 
     names = _all() if args.solver == "all" else list(dict.fromkeys(n.strip() for n in args.solver.split(",")))
     for name in names:
-        make_solver(name)  # an unknown name fails before any work
-    if names[0] != "ipopt" and "ipopt" in names:
-        names = ["ipopt"] + [n for n in names if n != "ipopt"]  # the reference runs the experiments
+        configuration(name).make()  # an unknown or unavailable name fails before any work
+    ref = reference().label
+    if names[0] != ref and ref in names:
+        names = [ref] + [n for n in names if n != ref]  # the reference runs the experiments
     duration = number("--duration", args.duration, positive=True)
     if duration / PAPER_DT > MAX_STEPS:
         raise ScenarioError("--duration", f"gives {duration / PAPER_DT:.3g} steps; at most {MAX_STEPS}")
@@ -129,18 +132,18 @@ def _names(field: str, value: str | None, known: Sequence[str]) -> list[str] | N
 def cmd_theorem1(args: argparse.Namespace) -> int:
     """Theorem 1 at the scenario's initial state, for one backend or several (then with the ν spread)."""
     from bench.theorem1 import cross_backend, format_case, format_spread
-    from problems.mompc import build_problem
+    from problems.build import build_problem
     from problems.scenario import load_scenario
     from problems.validate import number
-    from solvers import SOLVERS, available_solvers
+    from solvers import available_labels, configurations, labels
 
     scenario = load_scenario(args.scenario)
-    names = _all() if args.solver == "all" else _names("--solver", args.solver, list(SOLVERS))
-    if names and set(names) - set(available_solvers()):
-        raise ScenarioError("--solver", f"not available here: {', '.join(sorted(set(names) - set(available_solvers())))}")
+    names = _all() if args.solver == "all" else _names("--solver", args.solver, labels())
+    if names and set(names) - set(available_labels()):
+        raise ScenarioError("--solver", f"not available here: {', '.join(sorted(set(names) - set(available_labels())))}")
     epsilons = None if not args.epsilon else [number("--epsilon", e, nonneg=True) for e in args.epsilon]
     options = {n: scenario.solver_options for n in names}
-    cases, spread = cross_backend(build_problem(scenario), names, epsilons, options)
+    cases, spread = cross_backend(build_problem(scenario), configurations(names), epsilons, options)
     if args.json:
         for case in cases:
             print(dumps(case))
@@ -154,13 +157,13 @@ def cmd_theorem1(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from bench.backends import configurations
-    from bench.compare import DEFAULT_SCENARIOS, HORIZONS, SCENARIO_DIR, run_compare
+    from bench.compare import DEFAULT_SCENARIOS, HORIZONS, run_compare
+    from problems.scenario import builtin_names
     from problems.validate import integer
-    from solvers import available_solvers
+    from solvers import available_labels, configurations
 
-    solvers = _names("--solvers", args.solvers, available_solvers())
-    scenarios = _names("--scenarios", args.scenarios, sorted(p.stem for p in SCENARIO_DIR.glob("*.toml")))
+    solvers = _names("--solvers", args.solvers, available_labels())
+    scenarios = _names("--scenarios", args.scenarios, builtin_names())
     steps = None if args.steps is None else integer("--steps", args.steps, 1, 100_000)
     out = _output_dir(args.out, "index.html")
     configs = configurations(solvers)
@@ -195,30 +198,30 @@ def build_parser() -> argparse.ArgumentParser:
     for name, fn, help_ in (("solve", cmd_solve, "one MOMPC solve at the scenario's initial state"),
                             ("simulate", cmd_simulate, "a closed-loop run (Algorithm 1 or 2)")):
         p = sub.add_parser(name, help=help_)
-        p.add_argument("scenario", help="scenario file (TOML)")
-        p.add_argument("--solver", default="ipopt")
+        p.add_argument("scenario", help="scenario file (TOML) or built-in scenario name (e.g. paper-ws)")
+        p.add_argument("--solver", help="a backend or configuration label, e.g. sqp-piqp-rti (default: the reference)")
         if name == "solve":
             p.add_argument("--json", action="store_true", help="print one JSON object")
         else:
             p.add_argument("--out", required=True, help="output directory")
         p.set_defaults(fn=fn)
     p = sub.add_parser("theorem1", help="Theorem 1 (WS/LO dual-weight equivalence) at the initial state")
-    p.add_argument("scenario", help="scenario file (TOML)")
-    p.add_argument("--solver", default="ipopt", help="a backend, a comma-separated list, or 'all'")
+    p.add_argument("scenario", help="scenario file (TOML) or built-in scenario name")
+    p.add_argument("--solver", help="a backend, a comma-separated list, or 'all' (default: the reference)")
     p.add_argument("--epsilon", type=float, action="append",
                    help="ε of LO stage 2 (repeatable; default: 0 and one ε of each case of the proof)")
     p.add_argument("--json", action="store_true", help="one JSON object per case")
     p.set_defaults(fn=cmd_theorem1)
     p = sub.add_parser("reproduce", help="Section VI of the paper under both convention presets")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--solver", default="ipopt",
+    p.add_argument("--solver",
                    help="a backend, a comma-separated list, or all (the default comparison's backends; claims per backend, the first runs the experiments)")
     p.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run (default 20)")
     p.set_defaults(fn=cmd_reproduce)
     p = sub.add_parser("compare", help="every available backend on the paper's scenarios, then the report")
     p.add_argument("--out", required=True, help="output directory (results/ and the report)")
     p.add_argument("--solvers", help="comma-separated backends (default: every available one)")
-    p.add_argument("--scenarios", help="comma-separated scenario names from scenarios/ (default: paper-ws,paper-lo)")
+    p.add_argument("--scenarios", help="comma-separated built-in scenario names (default: paper-ws,paper-lo)")
     p.add_argument("--steps", type=int, help="closed-loop steps per run (default: the scenario's duration)")
     p.add_argument("--no-scaling", action="store_true", help="skip the horizon-scaling study")
     p.set_defaults(fn=cmd_compare)
@@ -232,6 +235,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if getattr(args, "solver", "") is None:
+            from solvers import reference
+
+            args.solver = reference().label
         return args.fn(args)
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -2,20 +2,19 @@
 
 from __future__ import annotations
 
-import csv
-import math
 import sys
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path as FsPath
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
+import pandas as pd
 
 from bench.controller import MOMPCController
-from bench.metrics import summarize
-from bench.serialize import write_json
-from problems.mompc import MOMPCProblem
+from bench.metrics import metrics_from_table, path_error_column
+from bench.serialize import write_csv, write_json
 from problems.plant import Plant
+from problems.problem import MOMPCProblem
 from solvers import Solver
 
 TRAJECTORY_COLUMNS = (
@@ -42,6 +41,38 @@ class ClosedLoopLog:
 
     def column(self, name: str) -> np.ndarray:
         return np.array([np.nan if r.get(name) is None else r[name] for r in self.rows], dtype=float)
+
+    def table(self) -> pd.DataFrame:
+        """The rows as a table (missing values NaN), as trajectory.csv holds them."""
+        return pd.DataFrame([{k: np.nan if v is None else v for k, v in r.items()} for r in self.rows])
+
+    def meta(self) -> dict[str, Any]:
+        """The run's settings, as run.json holds them (docs/formats.md)."""
+        sc, ocp = self.problem.scenario, self.problem.ocp
+        return {
+            "scenario": sc.name, "solver": self.solver,
+            "formulation": sc.formulation, "conventions": sc.conventions_name,
+            "switches": {k: getattr(sc.conventions, k)
+                         for k in ("integrator", "input_reference", "stage_range", "speed_reference", "path_dynamics")},
+            "beta": sc.beta if sc.formulation == "ws" and sc.alpha is None else None,
+            "alpha": sc.alpha, "u_ref": sc.u_ref, "force_max": list(sc.force_max),
+            # Bounds of the `vs` column, the path input (v_s, or s̈ under (39)).
+            "vs_min": float(ocp.lbu[3]), "vs_max": float(ocp.ubu[3]),
+            "horizon": sc.horizon, "dt": sc.dt, "weights": sc.weights_name,
+            "path": {"type": sc.path.kind, **sc.path.params},
+            "vehicle": asdict(sc.vehicle),
+            "coordinates": sc.coordinates,  # Section V (docs/section5.md)
+            **({"terminal": sc.terminal, "alpha_rule": sc.alpha_rule, "epsilon_rule": sc.epsilon_rule,
+                "q_eps": sc.q_eps} if sc.coordinates == "error" else {}),
+        }
+
+    def path_errors(self) -> np.ndarray:
+        """‖(x, y) − p(s)‖ at every logged time (NaN where the state is not finite)."""
+        return path_error_column(self.table(), self.problem.path_point)
+
+    def metrics(self) -> dict[str, Any]:
+        """The summary.json fields (docs/formats.md; the added ones in docs/validation.md)."""
+        return metrics_from_table(self.table(), self.meta(), self.problem.path_point)
 
 
 def run_closed_loop(
@@ -71,6 +102,7 @@ def run_closed_loop(
             solve_time_s=d.solve_time_s, iterations=d.iterations, status=d.status, success=d.success,
         )
         row.update({f"stat_{key}": float(v) for key, v in d.result.stats.items()})
+        row.update({f"ctrl_{key}": float(v) for key, v in d.controller.items()})
         rows.append(row)
         if progress is not None:
             progress(k + 1, steps, row)
@@ -99,56 +131,23 @@ def stderr_progress(label: str, every: int = 20) -> Callable[[int, int, dict], N
     return report
 
 
-def write_run(log: ClosedLoopLog, out_dir: str | FsPath, label: str | None = None, extra: dict | None = None) -> dict:
+def write_run(log: ClosedLoopLog, out_dir: str | FsPath, record: dict | None = None, label: str | None = None) -> dict:
     """Write trajectory.csv, summary.json, path.csv and run.json (formats in docs/formats.md).
 
-    ``extra`` adds keys to run.json (a comparison's backend name and solver options).
+    ``record`` is the backend record of the configuration that ran (Configuration.record):
+    run.json carries it as ``backend_record``, and its label names the run.
     """
     out = FsPath(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    # A backend's own per-step numbers (SolveResult.stats) follow the fixed columns.
-    stats = sorted({k for row in log.rows for k in row if k.startswith("stat_")})
-    columns = TRAJECTORY_COLUMNS + tuple(stats)
-    with open(out / "trajectory.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=columns)
-        writer.writeheader()
-        for row in log.rows:
-            writer.writerow({k: _cell(row.get(k)) for k in columns})
-    summary = summarize(log)
+    # The backend's own per-step numbers (stat_) and the controller's (ctrl_) follow the fixed columns.
+    extra = sorted({k for row in log.rows for k in row if k.startswith(("stat_", "ctrl_"))})
+    write_csv(out / "trajectory.csv", TRAJECTORY_COLUMNS + tuple(extra), log.rows)
+    summary = log.metrics()
     write_json(out / "summary.json", summary)
     s = log.column("s")
     s_grid = np.linspace(min(0.0, np.nanmin(s)) - 0.5, np.nanmax(s) + 1.0, 600)
-    with open(out / "path.csv", "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(["s", "x", "y"])
-        for sv in s_grid:
-            writer.writerow([_cell(sv), *map(_cell, log.problem.path_point(sv))])
-    sc = log.problem.scenario
-    meta = {
-        "label": label or sc.name, "scenario": sc.name, "solver": log.solver,
-        "formulation": sc.formulation, "conventions": sc.conventions_name,
-        "switches": {k: getattr(sc.conventions, k)
-                     for k in ("integrator", "input_reference", "stage_range", "speed_reference", "path_dynamics")},
-        "beta": sc.beta if sc.formulation == "ws" and sc.alpha is None else None,
-        "alpha": sc.alpha, "u_ref": sc.u_ref, "force_max": list(sc.force_max),
-        # Bounds of the `vs` column, the path input (v_s, or s̈ under (39)).
-        "vs_min": float(log.problem.ocp.lbu[3]), "vs_max": float(log.problem.ocp.ubu[3]),
-        "horizon": sc.horizon, "dt": sc.dt, "weights": sc.weights_name,
-        "path": {"type": sc.path.kind, **sc.path.params},
-        "coordinates": sc.coordinates,  # Section V (docs/section5.md)
-        **({"terminal": sc.terminal, "alpha_rule": sc.alpha_rule, "epsilon_rule": sc.epsilon_rule, "q_eps": sc.q_eps}
-           if sc.coordinates == "error" else {}),
-        **(extra or {}),
-    }
-    write_json(out / "run.json", meta)
+    write_csv(out / "path.csv", ("s", "x", "y"),
+              ({"s": sv, **dict(zip("xy", map(float, log.problem.path_point(sv))))} for sv in s_grid))
+    label = label or (record or {}).get("label") or log.problem.scenario.name
+    write_json(out / "run.json", {"label": label, **log.meta(), "backend_record": record})
     return summary
-
-
-def _cell(value) -> str:
-    if value is None:
-        return ""
-    if isinstance(value, (bool, np.bool_)):
-        return str(bool(value))
-    if isinstance(value, (float, np.floating)):
-        return "" if math.isnan(value) else repr(float(value))
-    return str(value)

@@ -5,8 +5,8 @@ LO-MOMPC: (18a) for J1*, then (18b) with the relaxation (20), δ = J1* + ε.
 
 Section V (``coordinates = "error"``, docs/section5.md): WS with ``alpha_rule =
 "subproblem"`` solves the α-subproblem (28) before (27); LO with ``epsilon_rule =
-"theorem3"`` sets ε by Theorem 3's rule. Their own numbers are added to the step's
-SolveResult.stats (logged as ``stat_<key>`` columns).
+"theorem3"`` sets ε by Theorem 3's rule. Their own numbers go in Decision.controller
+(logged as ``ctrl_<key>`` columns, apart from the backend's ``stat_<key>``; CONTROLLER_STATS).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from problems.mompc import MOMPCProblem
+from problems.problem import MOMPCProblem
 from problems.ocp import Guess, Scalarization
 from solvers import Solver, guarded_solve
 from solvers.result import SolveResult
@@ -35,6 +35,7 @@ class Decision:
     J1_star: float | None = None
     delta: float | None = None
     stages: list[dict] = field(default_factory=list)
+    controller: dict[str, float] = field(default_factory=dict)  # the controller's own numbers (CONTROLLER_STATS)
 
     @property
     def solve_time_s(self) -> float:
@@ -115,6 +116,19 @@ class MOMPCController:
         nu = float(r.nu[0]) if len(r.nu) else None
         return Decision(r.U[0].copy(), True, r.status, r, P, nu=nu, stages=stages, **extra)
 
+    @property
+    def plan(self) -> Guess | None:
+        """The last applied plan (WS, or LO stage 2): the next step's warm start."""
+        return self._plan
+
+    def state(self) -> tuple:
+        """The warm-start state between sampling instants, to be given back to :meth:`restore`."""
+        return (self._plan, self._stage1, self._ws_prev, self._last_step)
+
+    def restore(self, state: tuple) -> None:
+        """Return to a state taken with :meth:`state` (e.g. to time one step repeatedly)."""
+        self._plan, self._stage1, self._ws_prev, self._last_step = state
+
     def _fallback(self, r: SolveResult, P: np.ndarray, stages: list[dict], status: str, **extra) -> Decision:
         """A failed solve: apply the first input of the shifted previous plan, clipped to the bounds.
 
@@ -192,9 +206,9 @@ class MOMPCController:
 
     def _finish_ws(self, r: SolveResult, P: np.ndarray, stages: list[dict], alpha: float, alpha_d: float,
                    J_alpha: float, feasible: float, shift_stats: dict[str, float]) -> Decision:
-        r = replace(r, stats={**r.stats, "alpha_d": alpha_d, "J_alpha": J_alpha, "alpha_feasible": feasible,
-                              "alpha_solves": float(len(stages)), **shift_stats})
-        d = self._finish(r, P, stages, alpha=alpha)
+        ctrl = {"alpha_d": alpha_d, "J_alpha": J_alpha, "alpha_feasible": feasible,
+                "alpha_solves": float(len(stages)), **shift_stats}
+        d = self._finish(r, P, stages, alpha=alpha, controller=ctrl)
         self._ws_prev = (alpha, r.as_guess()) if d.success else None
         return d
 
@@ -220,12 +234,25 @@ class MOMPCController:
         stages.append(_stage_record("lo2", r2))
         stage2_ok = r2.success
         r = r2 if stage2_ok else replace(r1, status=f"stage 2: {r2.status}; stage-1 plan applied")
-        r = replace(r, stats={**r.stats, "epsilon_raw": eps_raw, "epsilon": delta - J1_star,
-                              "stage2_success": float(stage2_ok), **shift_stats})
-        d = self._finish(r, P, stages, J1_star=J1_star, delta=delta)
+        ctrl = {"epsilon_raw": eps_raw, "epsilon": delta - J1_star, "stage2_success": float(stage2_ok), **shift_stats}
+        d = self._finish(r, P, stages, J1_star=J1_star, delta=delta, controller=ctrl)
         self._last_step = (z0.copy(), d.omega.copy())
         return d
 
 
 ALPHA_BISECTIONS = 5  # (28): halvings of [α*₋₁, α_d]; α* is then within |α_d − α*₋₁|/32 of the boundary
 ALPHA_RTOL = 1e-6  # (28): J_W*(α) ≤ J_α + ALPHA_RTOL · max(1, |J_α|), the tolerance of bench/theorems.py
+
+
+# The controller's own numbers per step (Decision.controller, logged as ctrl_<key>): (unit, meaning).
+CONTROLLER_STATS = {
+    "alpha_d": ("-", "(28): the logistic weight α_d of (15) that the α-subproblem starts from"),
+    "J_alpha": ("-", "(28): J_α, the previous weights' objective of the shifted previous plan"),
+    "alpha_feasible": ("-", "(28): 1 when a feasible α was found, else 0"),
+    "alpha_solves": ("-", "(28): WS solves this step took"),
+    "shift_terminal_error": ("-", "distance of the shifted plan's z_N outside the terminal set (∞-norm)"),
+    "epsilon_raw": ("-", "Theorem 3's ε before the clamp at 0"),
+    "epsilon": ("-", "ε applied: δ − J1*"),
+    "stage2_success": ("-", "Theorem 3: 1 when LO stage 2 succeeded, else 0 (stage 1's plan applied)"),
+    "J1_shift": ("-", "Theorem 3: J1 of the shifted previous plan"),
+}

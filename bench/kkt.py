@@ -25,6 +25,7 @@ import numpy as np
 from scipy.optimize import nnls
 
 from problems.ocp import OCP, Scalarization
+from solvers.compiled import per_ocp
 
 
 @dataclass
@@ -44,25 +45,22 @@ class KKTReport:
                    self.complementarity, self.dual_feasibility, self.state_violation)
 
 
-_GRADIENTS: dict[int, tuple[OCP, ca.Function]] = {}  # single-shooting functions by OCP
+def _gradient_function(N: int, nx: int, nu: int, n_p: int, dynamics, objective_expressions) -> ca.Function:
+    Us = ca.SX.sym("U", nu, N)
+    z0 = ca.SX.sym("z0", nx)
+    Ps = ca.SX.sym("P", n_p, N + 1)
+    Z = [z0]
+    for k in range(N):
+        Z.append(dynamics(Z[-1], Us[:, k]))
+    J = ca.vertcat(*objective_expressions(ca.horzcat(*Z), Us, Ps))
+    states = ca.vertcat(*Z[1:])
+    return ca.Function("grad", [z0, Us, Ps], [J, ca.jacobian(J, ca.vec(Us)), states, ca.jacobian(states, ca.vec(Us))])
 
 
 def objective_gradients(ocp: OCP, x0: np.ndarray, P: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, ...]:
     """(J_i(U), ∇_U J_i(U), z_1 … z_N, ∂(z_1 … z_N)/∂U), U flattened stage by stage."""
-    cached = _GRADIENTS.get(id(ocp))
-    if cached is not None and cached[0] is ocp:
-        fun = cached[1]
-    else:
-        Us = ca.SX.sym("U", ocp.nu, ocp.N)
-        z0 = ca.SX.sym("z0", ocp.nx)
-        Ps = ca.SX.sym("P", ocp.np_stage, ocp.N + 1)
-        Z = [z0]
-        for k in range(ocp.N):
-            Z.append(ocp.dynamics(Z[-1], Us[:, k]))
-        J = ca.vertcat(*ocp.objective_expressions(ca.horzcat(*Z), Us, Ps))
-        states = ca.vertcat(*Z[1:])
-        fun = ca.Function("grad", [z0, Us, Ps], [J, ca.jacobian(J, ca.vec(Us)), states, ca.jacobian(states, ca.vec(Us))])
-        _GRADIENTS[id(ocp)] = (ocp, fun)
+    fun = per_ocp(ocp, "kkt-gradients", lambda: _gradient_function(
+        ocp.N, ocp.nx, ocp.nu, ocp.np_stage, ocp.dynamics, ocp.objective_expressions))
     return tuple(np.asarray(v) for v in fun(x0, U.T, P.T))
 
 

@@ -1,28 +1,26 @@
 """Closed-loop quality metrics, computed in one place for every report.
 
-Everything is computed from the trajectory table (the rows of a ClosedLoopLog, or
-trajectory.csv read back) and the run's settings (run.json), so that a report that
-reads only result files gets the same numbers as the run itself: :func:`summarize`
-(a log) and :func:`metrics_from_files` (a run directory) both go through
-:func:`metrics_from_table`. Definitions and thresholds: docs/validation.md.
+Everything is computed from a trajectory table (a closed loop's own, or trajectory.csv
+read back) and the run's settings (a dict, as in run.json), so that a report that reads
+only result files gets the same numbers as the run itself: a log's metrics and
+:func:`metrics_from_files` (a run directory) both go through :func:`metrics_from_table`.
+Definitions and thresholds: docs/validation.md.
 """
 
 from __future__ import annotations
 
 import json
+from dataclasses import asdict, dataclass
 from pathlib import Path as FsPath
-from typing import TYPE_CHECKING, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import pandas as pd
 
-if TYPE_CHECKING:
-    from bench.closed_loop import ClosedLoopLog
-
 CONVERGED_M = 0.05  # path error below which the vehicle counts as on the path [m]
 SURGE_TOL_MPS = 0.05  # |u − u_r| below which the surge counts as settled [m/s]
 BOUND_TOL = 1e-9  # input-bound violation (relative to max(1, |bound|)) still counted as within bounds
-MONOTONE_RTOL = 1e-6  # J1*_{k+1} > J1*_k (1 + rtol) + 1e-9 counts as an increase
+MONOTONE_RTOL = 1e-6  # J_{k+1} > J_k + rtol · max(1, |J_k|) counts as an increase
 
 
 # -- arrays ---------------------------------------------------------------------------
@@ -41,13 +39,39 @@ def trapezoid(t: np.ndarray, values: np.ndarray) -> float:
     return float(np.sum(0.5 * (values[1:] + values[:-1]) * np.diff(t)))
 
 
-def increases(values: np.ndarray) -> tuple[int, float]:
-    """(number of increases, largest relative increase) of a sequence meant to decrease."""
-    v = values[np.isfinite(values)]
-    d = v[1:] - v[:-1]
-    bad = d > MONOTONE_RTOL * np.abs(v[:-1]) + 1e-9
-    rel = float(np.max(d[bad] / np.maximum(np.abs(v[:-1][bad]), 1e-12))) if bad.any() else 0.0
-    return int(bad.sum()), rel
+@dataclass
+class MonotonicityReport:
+    """How far a sequence is from non-increasing (the one definition of "an increase")."""
+
+    n: int  # finite values compared
+    skipped: int  # non-finite values (failed steps)
+    violations: int  # increases beyond rtol · max(1, |J_prev|)
+    largest_increase: float  # max over k of J_k − J_prev (≤ 0 when the sequence decreases throughout)
+    largest_relative_increase: float  # the same over max(1, |J_prev|)
+    first_violation: int | None  # index in the input sequence
+    rtol: float
+
+    @property
+    def holds(self) -> bool:
+        return self.violations == 0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "holds": self.holds}
+
+
+def monotonicity(values: Sequence[float] | np.ndarray, rtol: float = MONOTONE_RTOL) -> MonotonicityReport:
+    """Check J_k ≤ J_prev + rtol · max(1, |J_prev|) for consecutive finite values (NaN skipped)."""
+    J = np.asarray(values, dtype=float).ravel()
+    idx = np.nonzero(np.isfinite(J))[0]
+    steps = J[idx[1:]] - J[idx[:-1]]
+    scale = np.maximum(1.0, np.abs(J[idx[:-1]]))
+    bad = steps > rtol * scale
+    return MonotonicityReport(
+        n=len(idx), skipped=len(J) - len(idx), violations=int(np.sum(bad)),
+        largest_increase=float(np.max(steps, initial=-np.inf)),
+        largest_relative_increase=float(np.max(steps / scale, initial=-np.inf)),
+        first_violation=int(idx[1:][bad][0]) if np.any(bad) else None, rtol=rtol,
+    )
 
 
 def _stat(values: np.ndarray, fn) -> float | None:
@@ -125,7 +149,7 @@ def metrics_from_table(df: pd.DataFrame, run_meta: dict, path_point: Callable[[f
     surge_err = u - u_ref
     J1, J2, J1s = (_col(df, c)[applied] for c in ("J1", "J2", "J1_star"))
     iters = _col(df, "iterations")[applied]
-    n_inc, worst_inc = increases(J1s) if np.isfinite(J1s).any() else (None, None)
+    mono = monotonicity(J1s) if np.isfinite(J1s).any() else None
     k_max = int(np.nanargmax(J2)) if np.isfinite(J2).any() else None
 
     def last(v: np.ndarray) -> float | None:
@@ -165,7 +189,8 @@ def metrics_from_table(df: pd.DataFrame, run_meta: dict, path_point: Callable[[f
         "J2_max": _finite(J2[k_max]) if k_max is not None else None,
         "J2_max_time_s": float(t[k_max]) if k_max is not None else None,
         "J1_star_first": first(J1s), "J1_star_final": last(J1s),
-        "J1_star_increases": n_inc, "J1_star_largest_increase": worst_inc,
+        "J1_star_increases": mono.violations if mono else None,
+        "J1_star_largest_increase": (max(0.0, mono.largest_relative_increase) if mono.violations else 0.0) if mono else None,
         "mean_solve_time_s": _stat(times, np.mean),
         "total_solve_time_s": _stat(times, np.sum),
         "mean_iterations": _stat(iters, np.mean),
@@ -182,41 +207,3 @@ def read_run(run_dir: str | FsPath) -> tuple[pd.DataFrame, dict]:
 def metrics_from_files(run_dir: str | FsPath) -> dict:
     """The metrics of a run from its result files alone."""
     return metrics_from_table(*read_run(run_dir))
-
-
-# -- logs -----------------------------------------------------------------------------
-def _meta(log: "ClosedLoopLog") -> dict:
-    """The run.json settings the metrics need, from the log's problem."""
-    sc, ocp = log.problem.scenario, log.problem.ocp
-    return {"u_ref": sc.u_ref, "force_max": list(sc.force_max), "vs_min": float(ocp.lbu[3]),
-            "vs_max": float(ocp.ubu[3]), "switches": {"path_dynamics": sc.conventions.path_dynamics}}
-
-
-def _table(log: "ClosedLoopLog") -> pd.DataFrame:
-    return pd.DataFrame([{k: np.nan if v is None else v for k, v in r.items()} for r in log.rows])
-
-
-def path_errors(log: "ClosedLoopLog") -> np.ndarray:
-    """‖(x, y) − p(s)‖ at every logged time (NaN where the state is not finite)."""
-    return path_error_column(_table(log), log.problem.path_point)
-
-
-def convergence_time(log: "ClosedLoopLog", threshold: float) -> float | None:
-    """First time after which the path error stays below ``threshold`` (None: never)."""
-    return settling_time(log.column("t"), path_errors(log), threshold)
-
-
-def integrated_path_error(log: "ClosedLoopLog") -> float:
-    """∫ ‖(x, y) − p(s)‖ dt over the run [m·s] (trapezoidal rule)."""
-    return trapezoid(log.column("t"), path_errors(log))
-
-
-def mean_surge_last(log: "ClosedLoopLog", seconds: float = 5.0) -> float:
-    """Mean surge velocity u over the last ``seconds`` of the run [m/s]."""
-    t = log.column("t")
-    return float(np.mean(log.column("u")[t >= t[-1] - seconds]))
-
-
-def summarize(log: "ClosedLoopLog") -> dict:
-    """The summary.json fields (docs/formats.md; the added ones in docs/validation.md)."""
-    return metrics_from_table(_table(log), _meta(log), log.problem.path_point)

@@ -19,14 +19,14 @@ trace runs on, and ``dist`` of those LO points is the size of the dent.
 
 from __future__ import annotations
 
-import csv
 import math
 from pathlib import Path
 
 import numpy as np
 
+from bench.serialize import write_csv
 from bench.theorem1 import j2_minimiser_span
-from problems.mompc import MOMPCProblem
+from problems.problem import MOMPCProblem
 from problems.ocp import Guess, Scalarization
 from solvers import Solver, guarded_solve
 
@@ -150,16 +150,4 @@ def summarize_front(rows: list[dict]) -> dict:
 
 def write_pareto_csv(rows: list[dict], path: str | Path) -> None:
     """The Pareto result file (docs/validation.md): one row per solved point, NaN as empty."""
-    with open(path, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=COLUMNS)
-        writer.writeheader()
-        for r in rows:
-            writer.writerow({k: _cell(r[k]) for k in COLUMNS})
-
-
-def _cell(v) -> str:
-    if isinstance(v, bool):
-        return str(v)
-    if isinstance(v, float):
-        return "" if not math.isfinite(v) else repr(v)
-    return str(v)
+    write_csv(path, COLUMNS, rows)

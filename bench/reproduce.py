@@ -25,11 +25,12 @@ from pathlib import Path as FsPath
 
 from bench.claims import lo_claims, ws_claims
 from bench.closed_loop import ClosedLoopLog, run_closed_loop, stderr_progress, write_run
-from bench.metrics import CONVERGED_M, convergence_time, increases, mean_surge_last
+from bench.metrics import monotonicity
 from bench.pareto import pareto_study, write_pareto_csv
-from problems.mompc import build_problem
-from problems.scenario import DEFAULT_EPSILON_REL, Scenario, parse_scenario
-from solvers import make_solver
+from bench.serialize import write_csv
+from problems.build import build_problem
+from problems.scenario import DEFAULT_EPSILON_REL, Scenario, load_builtin
+from solvers import configuration, reference
 
 # β of Fig. 1 is not printed (docs/paper.md, item 5): a decade either side of Fig. 2's β = 1.
 BETAS = (0.1, 1.0, 10.0)
@@ -40,43 +41,41 @@ PAPER_DT = 0.1  # Δt of Section VI
 
 
 def paper_scenario(formulation: str, conventions: str, duration: float) -> Scenario:
-    """Section VI: the sinusoid, x(0) = (0.5, 0, 0, 0, 0, 0), s(0) = 0, N = 10, Δt = 0.1."""
-    return parse_scenario({
-        "path": {"type": "sinusoid"},
-        "mpc": {"formulation": formulation, "conventions": conventions, "horizon": 10, "dt": PAPER_DT},
-        "initial": {"state": [0.5, 0.0, 0.0, 0.0, 0.0, 0.0], "s": 0.0},
-        "sim": {"duration": duration},
-    }, name=f"{conventions}-{formulation}")
+    """Section VI under a preset: the built-in scenario ``<conventions>-<formulation>`` (scenario files)."""
+    return load_builtin(f"{conventions}-{formulation}").with_(duration=duration)
 
 
-def reproduce(out: str | FsPath, solver_names: tuple[str, ...] = ("ipopt",), duration: float = 20.0) -> FsPath:
+def reproduce(out: str | FsPath, solver_names: tuple[str, ...] | None = None, duration: float = 20.0) -> FsPath:
     out = FsPath(out)
     runs_dir = out / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     claims, experiments = [], []
+    solver_names = solver_names or (reference().label,)
     solver_name = solver_names[0]
 
     def run(label: str, scenario: Scenario, name: str = solver_name, into: FsPath = runs_dir) -> ClosedLoopLog:
         print(f"[{time.perf_counter() - started:5.1f} s] {label} ({name})", file=sys.stderr, flush=True)
-        solver = make_solver(name, scenario.solver_options)
-        log = run_closed_loop(build_problem(scenario), solver, progress=stderr_progress(label, every=100))
-        write_run(log, into / label, label=label)
+        config = configuration(name)
+        log = run_closed_loop(build_problem(scenario), config.make(scenario.solver_options),
+                              progress=stderr_progress(label, every=100))
+        write_run(log, into / label, config.record(scenario.solver_options), label=label)
         return log
 
     def claim_rows(found: list, name: str) -> list[dict]:
         return [{"solver": name, **c.row()} for c in found]
 
     def experiment(label: str, log: ClosedLoopLog, purpose: str) -> None:
-        n_inc, _ = increases(log.column("J1_star")[:-1])
-        t_conv = convergence_time(log, CONVERGED_M)
+        n_inc = monotonicity(log.column("J1_star")[:-1]).violations
+        m = log.metrics()
+        t_conv = m["convergence_time_s"]
         sc = log.problem.scenario
         experiments.append({
             "run": label, "purpose": purpose, "formulation": sc.formulation, "conventions": sc.conventions_name,
             "input_reference": sc.conventions.input_reference,
             "epsilon": _epsilon_label(sc),
             "convergence_time_s": "" if t_conv is None else t_conv,
-            "mean_surge_last_5s": round(mean_surge_last(log), 4),
+            "mean_surge_last_5s": round(m["mean_surge_last_5s"], 4),
             "J1_star_increases": n_inc if sc.formulation == "lo" else "",
             "failed_steps": sum(not r["success"] for r in log.rows[:-1]),
         })
@@ -115,7 +114,7 @@ def reproduce(out: str | FsPath, solver_names: tuple[str, ...] = ("ipopt",), dur
 
     # Remark 2: the LO ε-sweep and the WS α-sweep on one Pareto front (paper preset, initial state).
     print(f"[{time.perf_counter() - started:5.1f} s] Pareto front", file=sys.stderr, flush=True)
-    rows, _ = pareto_study(build_problem(paper_scenario("ws", "paper", duration)), make_solver(solver_name))
+    rows, _ = pareto_study(build_problem(paper_scenario("ws", "paper", duration)), configuration(solver_name).make())
     write_pareto_csv(rows, out / "pareto.csv")
 
     from reports.reproduction import write_reproduction_report
@@ -134,7 +133,4 @@ def _epsilon_label(sc: Scenario) -> str:
 
 
 def _write_csv(path: FsPath, rows: list[dict]) -> None:
-    with open(path, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv(path, list(rows[0]), rows)

@@ -21,17 +21,17 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from bench.backends import Configuration, reference
 from bench.closed_loop import ClosedLoopLog, run_closed_loop
 from bench.kkt import kkt_report
-from problems.mompc import MOMPCProblem, build_problem
+from problems.build import build_problem
+from problems.problem import MOMPCProblem
 from problems.ocp import Guess, Scalarization
-from solvers import guarded_solve
+from solvers import Configuration, guarded_solve, reference
 from solvers.result import SolveResult
 
 SOLVE_COLUMNS = (
     "scenario", "solver", "backend", "case", "start", "step", "t", "status", "success", "solve_time_s",
-    "iterations", "objective", "ref_objective", "objective_gap_rel", "u_gap_rel", "kkt", "agrees",
+    "iterations", "objective", "ref_objective", "objective_gap_rel", "u_gap_rel", "kkt", "agrees", "agreement_tol",
 )
 SCALING_COLUMNS = (
     "scenario", "solver", "backend", "horizon", "steps", "failed_steps", "median_step_s", "p95_step_s",
@@ -98,14 +98,14 @@ def _row(problem: MOMPCProblem, config: Configuration, pb: StudyProblem, start: 
         "start": start, "step": step, "t": step * problem.scenario.dt, "status": r.status, "success": bool(r.success),
         "solve_time_s": r.solve_time_s, "iterations": r.iterations, "objective": r.objective,
         "ref_objective": f_ref, "objective_gap_rel": gap, "u_gap_rel": u_gap, "kkt": kkt,
-        "agrees": bool(finite and abs(gap) <= config.objective_agreement),
+        "agrees": bool(finite and abs(gap) <= config.agreement_tol), "agreement_tol": config.agreement_tol,
     }
 
 
 def solve_study(problem: MOMPCProblem, log: ClosedLoopLog, configs: Iterable[Configuration],
                 steps: Iterable[int], progress: Callable[[str], None] | None = None) -> list[dict]:
     """Rows of SOLVE_COLUMNS: every configuration on the problems of the sampled steps of ``log``."""
-    ref_solver = reference()
+    ref_solver = reference().make()
     problems = {k: problems_at(problem, log, k, ref_solver) for k in steps if k < len(log.rows) - 1}
     rows = []
     for config in configs:

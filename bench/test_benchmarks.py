@@ -1,6 +1,6 @@
 """Benchmarks: ``pytest bench --benchmark-only`` (kept out of the default test run).
 
-Every available backend configuration (bench/backends.py) on the paper's WS and LO
+Every available default backend configuration (solvers.configurations()) on the paper's WS and LO
 scenarios, at the state of step 20 of the reference closed loop:
 
 * ``cold solve`` / ``warm solve``: one OCP solve (WS (14), or LO stage 2 (18b) with the
@@ -13,8 +13,8 @@ scenarios, at the state of step 20 of the reference closed loop:
 Groups hold the same work for every backend, so ``--benchmark-group-by=group`` compares
 backends; save with ``--benchmark-autosave`` and compare runs with
 ``pytest-benchmark compare``. Each benchmark asserts that the solve succeeded and that its
-objective agrees with the reference (IPOPT at tol 1e-10) within the configuration's
-stated tolerance, so a fast wrong answer fails instead of looking good. Targets are
+objective agrees with the reference (solvers.reference(): IPOPT at tol 1e-10) within the
+tolerance its backend record states, so a fast wrong answer fails instead of looking good. Targets are
 read off these numbers (medians in one run), never asserted as timings.
 """
 
@@ -22,19 +22,17 @@ from __future__ import annotations
 
 import time
 from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from bench.backends import Configuration, configurations, reference
 from bench.closed_loop import run_closed_loop
 from bench.controller import MOMPCController
 from bench.studies import problems_at
-from problems.mompc import build_problem
-from problems.scenario import load_scenario
+from problems.build import build_problem
+from problems.scenario import load_builtin
+from solvers import Configuration, configurations, reference
 
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 CONFIGS = configurations()
 SINGLE = [c for c in CONFIGS if not c.closed_loop_only]
 STEP = 20  # the benchmarked state: t = 2 s of the paper's run
@@ -58,18 +56,23 @@ def _labels(configs: list[Configuration]) -> list[str]:
 
 @lru_cache(maxsize=None)
 def _problem(scenario: str, horizon: int = 10):
-    return build_problem(load_scenario(SCENARIO_DIR / f"{scenario}.toml").with_(horizon=horizon))
+    return build_problem(load_builtin(scenario).with_(horizon=horizon))
 
 
 @lru_cache(maxsize=None)
 def _reference_log(scenario: str, horizon: int = 10):
-    return run_closed_loop(_problem(scenario, horizon), reference(), steps=STEP + 1)
+    return run_closed_loop(_problem(scenario, horizon), reference().make(), steps=STEP + 1)
 
 
 @lru_cache(maxsize=None)
 def _case(scenario: str, horizon: int = 10):
     """The last problem of step STEP (WS, or LO stage 2), with the reference's solution."""
-    return problems_at(_problem(scenario, horizon), _reference_log(scenario, horizon), STEP, reference())[-1]
+    return problems_at(_problem(scenario, horizon), _reference_log(scenario, horizon), STEP, reference().make())[-1]
+
+
+def _record(config: Configuration) -> dict:
+    """What a report needs to know of the configuration (the reference, the agreement tolerance)."""
+    return {"reference": config.label == reference().label, "agreement_tol": config.agreement_tol}
 
 
 def _gap(objective: float, ref: float) -> float:
@@ -81,7 +84,7 @@ def _agreement(config: Configuration, ocp, r, ref) -> tuple[float, float]:
     the largest deviation of ω_0 from the reference's, relative to the input ranges."""
     if config.closed_loop_only:
         return float(np.max(np.abs(r.U[0] - ref.U[0]) / (ocp.ubu - ocp.lbu))), RTI_INPUT_AGREEMENT
-    return _gap(r.objective, ref.objective), config.objective_agreement
+    return _gap(r.objective, ref.objective), config.agreement_tol
 
 
 @pytest.mark.parametrize("config", _labels(SINGLE))
@@ -94,10 +97,10 @@ def test_solve(benchmark, scenario, start, config):
     guess = pb.cold_start(case.z0, case.P) if start == "cold" else case.warm
     solver = config.make()
     r = benchmark(solver.solve, pb.ocp, case.z0, case.P, case.scal, guess)
-    benchmark.extra_info.update(iterations=r.iterations, status=r.status,
+    benchmark.extra_info.update(iterations=r.iterations, status=r.status, **_record(config),
                                 objective_gap=_gap(r.objective, case.ref.objective))
     assert r.success, r.status
-    assert _gap(r.objective, case.ref.objective) <= config.objective_agreement
+    assert _gap(r.objective, case.ref.objective) <= config.agreement_tol
 
 
 def _step_benchmark(benchmark, config: Configuration, scenario: str, horizon: int) -> None:
@@ -108,10 +111,10 @@ def _step_benchmark(benchmark, config: Configuration, scenario: str, horizon: in
     # WARMUP steps before (a real-time iteration contracts over steps, not within one).
     for j in range(STEP - WARMUP, STEP):
         controller.decide(*log.state(j), log.rows[j]["s"])
-    plan, stage1 = controller._plan, controller._stage1
+    before = controller.state()
 
     def step():
-        controller._plan, controller._stage1 = plan, stage1
+        controller.restore(before)
         return controller.decide(xi, vs_prev, xi[6])
 
     started = time.perf_counter()
@@ -122,7 +125,8 @@ def _step_benchmark(benchmark, config: Configuration, scenario: str, horizon: in
     d = benchmark(step)
     ref = _case(scenario, horizon).ref
     gap, tolerance = _agreement(config, pb.ocp, d.result, ref)
-    benchmark.extra_info.update(iterations=d.iterations, status=d.status, gap=gap, gap_tolerance=tolerance)
+    benchmark.extra_info.update(iterations=d.iterations, status=d.status, gap=gap, gap_tolerance=tolerance,
+                                **_record(config))
     assert d.success, d.status
     assert gap <= tolerance
 
@@ -145,7 +149,7 @@ def test_scaling(benchmark, horizon, config):
 
 @lru_cache(maxsize=None)
 def _reference_run(scenario: str):
-    return run_closed_loop(_problem(scenario), reference())
+    return run_closed_loop(_problem(scenario), reference().make())
 
 
 # RMS distance of the closed-loop (x, y) trajectory to the reference's that counts as tracking it.
@@ -170,7 +174,7 @@ def test_closed_loop(benchmark, scenario, config):
     benchmark.extra_info.update({
         "median_step_s": float(np.median(times)), "p95_step_s": float(np.percentile(times, 95)),
         "max_step_s": float(np.max(times)), "median_iterations": float(np.median(its)),
-        "failed_steps": failed, "xy_rms_vs_reference_m": rms,
+        "failed_steps": failed, "xy_rms_vs_reference_m": rms, **_record(config),
     })
     assert failed == 0
     assert rms <= TRACKING_RMS_M

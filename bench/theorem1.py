@@ -20,9 +20,9 @@ import math
 import numpy as np
 
 from bench.kkt import kkt_report
-from problems.mompc import MOMPCProblem
 from problems.ocp import Guess, Scalarization
-from solvers import Solver, guarded_solve, make_solver
+from problems.problem import MOMPCProblem
+from solvers import Configuration, Solver, guarded_solve, reference
 from solvers.result import SolveResult
 
 # A cold-start WS solution counts as "the same point" below this relative distance in U.
@@ -139,13 +139,6 @@ def _failed(case: dict, results: list[SolveResult], why: str) -> dict:
     return case
 
 
-def theorem1_cases(problem: MOMPCProblem, solver: Solver, epsilons: list[float] | None = None,
-                   xi: np.ndarray | None = None) -> list[dict]:
-    """The cases for each ε (by default :func:`proof_epsilons`: ε = 0, Case 1, Case 2)."""
-    eps = proof_epsilons(problem, solver, xi) if epsilons is None else list(epsilons)
-    return [theorem1_case(problem, solver, e, xi) for e in eps]
-
-
 def _g(x, fmt: str = ".3e") -> str:
     return "-" if x is None else format(x, fmt)
 
@@ -173,22 +166,22 @@ def format_case(case: dict) -> str:
                                                      ("warm", w["status"]), ("cold", c["status"]))) + ")"))
 
 
-def cross_backend(problem: MOMPCProblem, names: list[str], epsilons: list[float] | None = None,
-                  options: dict[str, dict] | None = None, reference: str = "ipopt") -> tuple[list[dict], list[dict]]:
-    """Theorem 1 cases for each backend on one scenario, and the spread of ν per ε.
+def cross_backend(problem: MOMPCProblem, configs: list[Configuration], epsilons: list[float] | None = None,
+                  options: dict[str, dict] | None = None) -> tuple[list[dict], list[dict]]:
+    """Theorem 1 cases for each configuration on one scenario, and the spread of ν per ε.
 
-    ε by default from :func:`proof_epsilons` with the ``reference`` backend, so that every
-    backend solves the same problems. Returns (cases, spread rows); a spread row holds
+    ε by default from :func:`proof_epsilons` with the reference backend, so that every
+    backend solves the same problems. ``options`` (by label) are added to each
+    configuration's. Returns (cases, spread rows); a spread row holds
     ν and α of every backend (None where it failed or reports no ν) and
     ``nu_rel_spread`` = (max ν − min ν)/max ν over those that report one (None when all
     are below NU_ZERO: Case 2, where ``nu_abs_spread`` is the number to read).
     """
     options = options or {}
-    solvers = {n: make_solver(n, options.get(n)) for n in names}
+    solvers = {c.label: c.make(options.get(c.label)) for c in configs}
     if epsilons is None:
-        ref = solvers.get(reference) or make_solver(reference, options.get(reference))
-        epsilons = proof_epsilons(problem, ref)
-    cases = [theorem1_case(problem, solvers[n], e) for n in names for e in epsilons]
+        epsilons = proof_epsilons(problem, reference().make())
+    cases = [theorem1_case(problem, solvers[c.label], e) for c in configs for e in epsilons]
     return cases, nu_spread(cases)
 
 

@@ -7,55 +7,19 @@ Theorem 3 (LO with (30) and its ε rule): J1 of the applied plan is non-increasi
 too). Both: the error state ξ̃ → 0.
 
 An increase counts as a violation when it exceeds ``rtol · max(1, |J_prev|)``
-(MONOTONE_RTOL = 1e-6 by default); every violation is counted and the largest is
+(bench.metrics.monotonicity, MONOTONE_RTOL = 1e-6 by default); every violation is counted and the largest is
 reported, none is suppressed. Failed steps (NaN values) are skipped: a value is
 compared with the last finite one before it, and the skipped steps are counted.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
 from bench.closed_loop import STATE_COLUMNS, ClosedLoopLog
-from bench.metrics import MONOTONE_RTOL
-
-
-@dataclass
-class MonotonicityReport:
-    """How far a sequence is from non-increasing."""
-
-    n: int  # finite values compared
-    skipped: int  # non-finite values (failed steps)
-    violations: int  # increases beyond rtol · max(1, |J_prev|)
-    largest_increase: float  # max over k of J_k − J_prev (≤ 0 when the sequence decreases throughout)
-    largest_relative_increase: float  # the same over max(1, |J_prev|)
-    first_violation: int | None  # index in the input sequence
-    rtol: float
-
-    @property
-    def holds(self) -> bool:
-        return self.violations == 0
-
-    def as_dict(self) -> dict[str, Any]:
-        return {**asdict(self), "holds": self.holds}
-
-
-def monotonicity(values: Sequence[float] | np.ndarray, rtol: float = MONOTONE_RTOL) -> MonotonicityReport:
-    """Check J_k ≤ J_prev + rtol · max(1, |J_prev|) for consecutive finite values."""
-    J = np.asarray(values, dtype=float).ravel()
-    idx = np.nonzero(np.isfinite(J))[0]
-    steps = J[idx[1:]] - J[idx[:-1]]
-    scale = np.maximum(1.0, np.abs(J[idx[:-1]]))
-    bad = steps > rtol * scale
-    return MonotonicityReport(
-        n=len(idx), skipped=len(J) - len(idx), violations=int(np.sum(bad)),
-        largest_increase=float(np.max(steps, initial=-np.inf)),
-        largest_relative_increase=float(np.max(steps / scale, initial=-np.inf)),
-        first_violation=int(idx[1:][bad][0]) if np.any(bad) else None, rtol=rtol,
-    )
+from bench.metrics import MONOTONE_RTOL, monotonicity
 
 
 def error_norms(log: ClosedLoopLog) -> np.ndarray:
@@ -76,14 +40,14 @@ def theorem2_check(log: ClosedLoopLog, rtol: float = MONOTONE_RTOL) -> dict[str,
     a = log.column("alpha")[:-1]
     J_W = a * log.column("J1")[:-1] + (1.0 - a) * log.column("J2")[:-1]
     out = {"J_W": monotonicity(J_W, rtol).as_dict(), **_tail(error_norms(log)), **_steps(log)}
-    if any("stat_J_alpha" in r for r in log.rows):
+    if any("ctrl_J_alpha" in r for r in log.rows):
         # The proof's chain J_W*(t) ≤ J_α(t) ≤ J_W*(t−1): which link breaks. J_α(t) > J_W*(t−1) is the
         # shifted sequence Ũ⁰ costing more than the previous optimum (Assumption 3 failing along the loop).
-        J_alpha = log.column("stat_J_alpha")[:-1]
+        J_alpha = log.column("ctrl_J_alpha")[:-1]
         out["shift_exceeds_previous"] = _exceed(J_alpha[1:], J_W[:-1], rtol)
         out["optimum_exceeds_J_alpha"] = _exceed(J_W, J_alpha, rtol)
-        out["alpha_subproblem_infeasible"] = int(np.sum(log.column("stat_alpha_feasible")[:-1] == 0))
-        out["max_shift_terminal_error"] = float(np.nanmax(log.column("stat_shift_terminal_error")))
+        out["alpha_subproblem_infeasible"] = int(np.sum(log.column("ctrl_alpha_feasible")[:-1] == 0))
+        out["max_shift_terminal_error"] = float(np.nanmax(log.column("ctrl_shift_terminal_error")))
     return out
 
 
@@ -99,13 +63,13 @@ def theorem3_check(log: ClosedLoopLog, rtol: float = MONOTONE_RTOL) -> dict[str,
     out = {"J1": monotonicity(J1, rtol).as_dict(),
            "J1_star": monotonicity(log.column("J1_star")[:-1], rtol).as_dict(),
            **_tail(error_norms(log)), **_steps(log)}
-    if any("stat_J1_shift" in r for r in log.rows):
+    if any("ctrl_J1_shift" in r for r in log.rows):
         # The proof's chain J1(t) ≤ J1*(t) + ε ≤ J1(Ũ⁰) + ε ≤ J1(t−1) − ξ̃ᵀQ_εξ̃: J1(Ũ⁰) > J1(t−1) is the
         # shifted sequence costing more than the previous plan (Assumption 4 failing along the loop).
-        out["shift_exceeds_previous"] = _exceed(log.column("stat_J1_shift")[:-1][1:], J1[:-1], rtol)
-        out["max_shift_terminal_error"] = float(np.nanmax(log.column("stat_shift_terminal_error")))
-        out["epsilon_clamped"] = int(np.sum(log.column("stat_epsilon_raw")[:-1] < 0))
-        out["stage2_failed"] = int(np.sum(log.column("stat_stage2_success")[:-1] == 0))
+        out["shift_exceeds_previous"] = _exceed(log.column("ctrl_J1_shift")[:-1][1:], J1[:-1], rtol)
+        out["max_shift_terminal_error"] = float(np.nanmax(log.column("ctrl_shift_terminal_error")))
+        out["epsilon_clamped"] = int(np.sum(log.column("ctrl_epsilon_raw")[:-1] < 0))
+        out["stage2_failed"] = int(np.sum(log.column("ctrl_stage2_success")[:-1] == 0))
     return out
 
 

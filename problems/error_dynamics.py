@@ -36,7 +36,7 @@ import numpy as np
 
 from problems.integrators import INTEGRATORS
 from problems.manifold import feedforward_forces, path_reference, wrap_angle, zpe_state
-from problems.mompc import NU, MOMPCProblem, _state_error, augmented_ode, build_problem_parts
+from problems.problem import NU, MOMPCProblem, augmented_ode, problem_parts, state_error
 from problems.ocp import OCP, Objective
 from problems.paths import Path
 from problems.presets import ERROR_STATE_NAMES, INPUT_NAMES
@@ -99,34 +99,6 @@ def error_control(scenario: Scenario, xi: ca.SX, omega: ca.SX) -> ca.SX:
     vel_err = to_error(scenario.path, xs)[3:6]
     rate = ca.jtimes(vel_err, xs, augmented_ode(scenario)(xs, omega))
     return ca.substitute(rate, xs, xi)
-
-
-def printed_error_control(vehicle: Vehicle, path: Path, z: ca.SX, omega: ca.SX) -> ca.SX:
-    """τ̃ as printed in (35), with p_v = ṗ_v = 0 (9b) and M_ṙ for the printed M_v̇ of τ̃_3 (docs/paper.md, item 1)."""
-    V = vehicle
-    _, _, pt, ut, vt, rt, s, sdot = ca.vertsplit(z)
-    s_, sd_, sdd_ = ca.SX.sym("s"), ca.SX.sym("sd"), ca.SX.sym("sdd")
-    nu_p = zpe_state(path, s_, sd_)[3:6]
-    nu_dot = ca.jacobian(nu_p, s_) * sd_ + ca.jacobian(nu_p, sd_) * sdd_
-    ref = ca.Function("ref", [s_, sd_, sdd_], [nu_p, nu_dot])
-    (pu, pv, pr), (dpu, dpv, dpr) = (ca.vertsplit(a) for a in ref(s, sdot, omega[3]))
-    u = ut + pu * ca.cos(pt) - pv * ca.sin(pt)
-    v = vt + pu * ca.sin(pt) + pv * ca.cos(pt)
-    r = rt + pr
-    return ca.vertcat(
-        omega[0] / V.M_u + V.M_v / V.M_u * v * r - V.X_u / V.M_u * u - V.D_u / V.M_u * u * ca.fabs(u)
-        - (dpu * ca.cos(pt) + pu * ca.sin(pt) * rt - dpv * ca.sin(pt) + pv * ca.cos(pt) * rt),
-        omega[1] / V.M_v - V.M_u / V.M_v * u * r - V.Y_v / V.M_v * v - V.D_v / V.M_v * v * ca.fabs(v)
-        - (dpu * ca.sin(pt) - pu * ca.cos(pt) * rt + dpv * ca.cos(pt) + pv * ca.sin(pt) * rt),
-        omega[2] / V.M_r - (V.M_v - V.M_u) / V.M_r * u * v - V.N_r / V.M_r * r
-        - V.D_r / V.M_r * r * ca.fabs(r) - dpr,
-    )
-
-
-def printed_error_kinematics(z: ca.SX, p_r: ca.SX) -> ca.SX:
-    """(d/dt)(x̃, ỹ, ψ̃) of (36): (p_r ỹ − ũ + ỹ r̃, −p_r x̃ − ṽ − x̃ r̃, −r̃)."""
-    xt, yt, _, ut, vt, rt = ca.vertsplit(z[:NE])
-    return ca.vertcat(p_r * yt - ut + yt * rt, -p_r * xt - vt - xt * rt, -rt)
 
 
 @dataclass(frozen=True)
@@ -205,8 +177,8 @@ def build_error_problem(scenario: Scenario) -> ErrorMOMPCProblem:
     else:
         u_err = u - ca.vertcat(feedforward_forces(scenario.vehicle, path, p[0], p[1], 0), 0)
     ref2 = path_reference(path, p[0], p[1])
-    r2 = ca.vertcat(_state_error(xi, ref2), u_err)
-    r2_N = _state_error(xi, ref2)
+    r2 = ca.vertcat(state_error(xi, ref2), u_err)
+    r2_N = state_error(xi, ref2)
     objectives = (
         Objective("J1", ca.Function("r_J1", [z, u, p], [r1], ["z", "u", "p"], ["r"]),
                   np.tile(np.concatenate([W.Q1[:NE], W.R1[:3]]), (N, 1)),
@@ -231,7 +203,7 @@ def build_error_problem(scenario: Scenario) -> ErrorMOMPCProblem:
     xs = ca.SX.sym("xi", NX)
     kappa = ca.vertcat(feedforward_forces(scenario.vehicle, path, z[6], z[7], 0), 0)
     l1 = ca.dot(objectives[0].stage_weight[0] * r1, r1)
-    parts = build_problem_parts(scenario)
+    parts = problem_parts(scenario)
     return ErrorMOMPCProblem(
         scenario, ocp, *parts,
         _to_error=ca.Function("T", [xs], [to_error(path, xs)]),

@@ -16,12 +16,15 @@ radians. The path types and their scenario-file keys (defaults in brackets):
 ``waypoints`` natural cubic spline through ``points`` [[x0, y0], [x1, y1], ...]
               (at least 3, consecutive points distinct), parametrised by
               cumulative chord length t_0 = 0, t_i = t_{i-1} + |P_i - P_{i-1}|,
-              so s is approximately arc length. On [t_i, t_{i+1}]
+              so s is approximately arc length. On [t_i, t_{i+1})
               p(s) = c3_i d^3 + c2_i d^2 + c1_i d + c0_i with d = s - t_i;
               beyond the ends p continues along the end tangent,
-              p(s) = p(t_0) + (s - t_0) p'(t_0) for s < t_0 and likewise past t_n.
+              p(s) = p(t_0) + (s - t_0) p'(t_0) for s < t_0 and likewise from t_n on.
               Natural end conditions (p'' = 0 at t_0 and t_n) make that
               straight extension C2 too, so p is C2 and finite for every s.
+              The segment is found by bisection (``Waypoints.segment``), so an
+              evaluation costs O(log n) and adds O(1) nodes to an expression
+              graph, whatever the number of points.
 
 Usage::
 
@@ -121,6 +124,22 @@ class Waypoints(Path):
 
     The natural end condition makes the straight tangent continuation beyond
     the ends C2 as well, so a vehicle that overshoots sees no curvature jump.
+
+    Evaluation: the real line is cut into n + 2 pieces, the straight continuation
+    before t_0 (piece 0), the cubics on [t_i, t_{i+1}) (piece i + 1) and the
+    straight continuation from t_n on (piece n + 1), each written as the cubic
+    ((c3 d + c2) d + c1) d + c0 in d = s - base (c3 = c2 = 0 on the straight
+    pieces). ``segment`` is a CasADi function that finds the piece of s by
+    bisection over the knots (``ca.low``) and returns its row of the table: base
+    and coefficients. Inside an SX graph it is one call node, which is why an
+    evaluation adds O(1) nodes for any number of points.
+
+    The row is piecewise constant in s, so the derivatives of p(s) are those of
+    the cubic in d alone. To give the row exactly zero derivative, so that AD never
+    differentiates through the call node (at any order, forward or reverse), each
+    entry v travels as two integer-valued doubles, v = m 2^e, and is rebuilt as
+    floor(m) 2^floor(e): floor is the identity on integers and its derivative is
+    structurally zero. The rebuilt values are bit for bit those of the table.
     """
 
     kind: ClassVar[str] = "waypoints"
@@ -128,6 +147,9 @@ class Waypoints(Path):
     knots: np.ndarray = field(init=False, repr=False, compare=False)
     coeffs: np.ndarray = field(init=False, repr=False, compare=False)
     end_slopes: np.ndarray = field(init=False, repr=False, compare=False)
+    # (n + 2, 9): per piece [base, c3_x, c2_x, c1_x, c0_x, c3_y, c2_y, c1_y, c0_y]
+    table: np.ndarray = field(init=False, repr=False, compare=False)
+    segment: ca.Function = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         pts = np.asarray(self.points, dtype=float)
@@ -142,31 +164,49 @@ class Waypoints(Path):
             raise ScenarioError("path.points", f"points {i} and {i + 1} coincide")
         knots = np.concatenate(([0.0], np.cumsum(chords)))
         spline = CubicSpline(knots, pts, bc_type="natural")
+        end_slopes = spline(knots[[0, -1]], 1)
+        n = len(knots) - 1
+        table = np.zeros((n + 2, 9))
+        table[1:-1, 0] = knots[:-1]
+        table[1:-1, 1:5] = spline.c[:, :, 0].T
+        table[1:-1, 5:9] = spline.c[:, :, 1].T
+        for row, end in ((0, 0), (n + 1, -1)):
+            (x, y), (dx, dy) = pts[end], end_slopes[end]
+            table[row] = [knots[end], 0.0, 0.0, dx, x, 0.0, 0.0, dy, y]
         # The object is frozen: derived data is set once here and never changes.
         object.__setattr__(self, "knots", knots)
         object.__setattr__(self, "coeffs", spline.c)  # (4, segments, 2), highest power first
-        object.__setattr__(self, "end_slopes", spline(knots[[0, -1]], 1))
-
-    def _cubic(self, i: int, s: Any) -> Any:
-        c = self.coeffs[:, i, :]
-        d = s - self.knots[i]
-        return ca.vertcat(*(((c[0, j] * d + c[1, j]) * d + c[2, j]) * d + c[3, j] for j in range(2)))
-
-    def _tangent(self, end: int, s: Any) -> Any:
-        """Straight continuation past the first (end=0) or last (end=-1) point."""
-        (x, y), (dx, dy) = self.points[end], self.end_slopes[end]
-        d = s - self.knots[end]
-        return ca.vertcat(x + dx * d, y + dy * d)
+        object.__setattr__(self, "end_slopes", end_slopes)
+        object.__setattr__(self, "table", table)
+        object.__setattr__(self, "segment", _segment_function(knots, table))
 
     def position(self, s: Any) -> Any:
         if isinstance(s, Real):
             s = ca.DM(s)
-        n = len(self.knots) - 1
-        # Nested from the right, so each test needs only an upper bound s < t_{i+1}.
-        p = self._tangent(-1, s)
-        for i in range(n - 1, -1, -1):
-            p = ca.if_else(s < self.knots[i + 1], self._cubic(i, s), p)
-        return ca.if_else(s < self.knots[0], self._tangent(0, s), p)
+        row = self.segment(s)
+        v = ca.floor(row[:9]) * 2 ** ca.floor(row[9:])  # == the table's row, with zero derivative
+        d = s - v[0]
+        return ca.vertcat(*(((v[4 * j + 1] * d + v[4 * j + 2]) * d + v[4 * j + 3]) * d + v[4 * j + 4]
+                            for j in range(2)))
+
+
+def _segment_function(knots: np.ndarray, table: np.ndarray) -> ca.Function:
+    """casadi.Function s -> (m, e) (18x1): row k of ``table`` as v = m 2^e, k the piece of s.
+
+    Piece k holds s with grid[k] <= s < grid[k+1] on the grid (-inf, t_0, ..., t_n, inf),
+    by bisection. Each v is split exactly into integers: m with |m| < 2^53 and
+    e >= -1074, the exponent of the smallest subnormal, so that 2^e is a double.
+    """
+    _, exponent = np.frexp(table)
+    e = np.maximum(exponent - 53, -1074)
+    m = np.ldexp(table, -e)
+    assert np.array_equal(np.floor(m), m, equal_nan=True) and np.array_equal(np.ldexp(m, e), table, equal_nan=True)
+    grid = np.concatenate(([-np.inf], knots, [np.inf]))
+    s = ca.MX.sym("s")
+    k = ca.low(ca.DM(grid), s, {"lookup_mode": "binary"})
+    rows = ca.MX(ca.DM(np.concatenate([m, e.astype(float)], axis=1).T))  # (18, n + 2)
+    # never_inline: an SX caller keeps it as one call node (it has no SX form anyway).
+    return ca.Function("waypoints_segment", [s], [rows[:, k]], ["s"], ["row"], {"never_inline": True})
 
 
 PATH_TYPES: dict[str, type[Path]] = {

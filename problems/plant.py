@@ -13,7 +13,7 @@ import casadi as ca
 import numpy as np
 
 from problems.integrators import INTEGRATORS
-from problems.mompc import augmented_ode, state_size
+from problems.problem import augmented_ode, state_size
 from problems.scenario import Scenario
 from problems.vehicle import Vehicle
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import tomllib
 from dataclasses import dataclass, field, replace
+from importlib import resources
 from pathlib import Path as FsPath
 from typing import Any
 
@@ -229,19 +230,42 @@ def _section5(mpc: dict, formulation: str) -> dict[str, Any]:
     return out
 
 
+def builtin_names() -> list[str]:
+    """The scenarios that ship with the package (problems/scenarios/*.toml), by name."""
+    folder = resources.files("problems") / "scenarios"
+    return sorted(f.name.removesuffix(".toml") for f in folder.iterdir() if f.name.endswith(".toml"))
+
+
+def _parse_text(text: str, source: str, name: str) -> Scenario:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError("scenario", f"invalid TOML in {source}: {exc}") from None
+    except RecursionError:
+        raise ScenarioError("scenario", f"invalid TOML in {source}: nested too deeply") from None
+    return parse_scenario(data, name=name)
+
+
+def load_builtin(name: str) -> Scenario:
+    """A built-in scenario by name (``paper-ws``, …)."""
+    if name not in builtin_names():
+        raise ScenarioError("scenario", f"no built-in scenario {name!r} (built-in: {', '.join(builtin_names())})")
+    text = (resources.files("problems") / "scenarios" / f"{name}.toml").read_text(encoding="utf-8")
+    return _parse_text(text, f"built-in scenario {name}", name)
+
+
 def load_scenario(filename: str | FsPath) -> Scenario:
-    """Read and validate a scenario file."""
+    """Read and validate a scenario file, or a built-in scenario given by name (``paper-ws``)."""
     fs_path = FsPath(filename)
+    if not fs_path.exists() and str(filename) in builtin_names():
+        return load_builtin(str(filename))
     try:
         text = fs_path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise ScenarioError("scenario", f"file not found: {filename}") from None
+        raise ScenarioError("scenario", f"file not found: {filename} (nor a built-in scenario: "
+                                        f"{', '.join(builtin_names())})") from None
     except UnicodeDecodeError:
         raise ScenarioError("scenario", f"{filename} is not UTF-8 text") from None
     except OSError as exc:
         raise ScenarioError("scenario", f"cannot read {filename}: {exc.strerror}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError("scenario", f"invalid TOML in {filename}: {exc}") from None
-    return parse_scenario(data, name=fs_path.stem)
+    return _parse_text(text, str(filename), fs_path.stem)

@@ -17,11 +17,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
+from reports.read import PARETO, read_table  # noqa: E402
+
 
 def load_pareto(csv_path: str | Path) -> pd.DataFrame:
-    """The Pareto CSV with ``success`` as booleans."""
-    df = pd.read_csv(csv_path)
-    df["success"] = df["success"].astype(str) == "True"
+    """The Pareto CSV through the typed reader, ``success`` as plain booleans (every row has one)."""
+    df = read_table(csv_path, PARETO)  # PARETO.not_null: every row has its success flag
+    df["success"] = df["success"].astype(bool)
     return df
 
 
@@ -45,10 +47,12 @@ def plot_pareto(csv_path: str | Path, out_png: str | Path) -> Path:
     ax_map.semilogx(pos.epsilon, pos.alpha, "-o", ms=4, label="α = ν/(1+ν)")
     ax_map.set(xlabel="ε", ylabel="α", ylim=(-0.05, 1.05), title="LO: ε ↦ ν ↦ α")
     ax_map.legend()
-    meta = df.iloc[0]
-    fig.suptitle(f"{meta.scenario}, {meta.solver}, N = {meta.horizon}")
+    if len(df):
+        meta = df.iloc[0]
+        fig.suptitle(f"{meta.scenario}, {meta.solver}, N = {meta.horizon}")
     fig.tight_layout()
     out = Path(out_png)
+    out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return out

@@ -12,9 +12,25 @@ DT = 0.1
 TIMES = {"ipopt": [0.002, 0.002, 0.004, 0.002, 0.2], "fastqp": [0.001, 0.001, 0.003, 0.001, 0.001]}
 SUCCESS = {"ipopt": [True] * 5, "fastqp": [True, True, False, True, True]}
 ITERATIONS = {"ipopt": [10, 8, 6, 6, 5], "fastqp": [3, 3, 50, 2, 2]}
+# The new fields of run.json (docs/formats.md): the backend's own record and the vehicle.
+AGREEMENT_TOL = {"ipopt": 1e-6, "fastqp": 1e-4}
+APPROXIMATE = {"ipopt": None, "fastqp": "first-order QP iterations (test)"}
+VEHICLE = {"M_u": 283.6, "M_v": 593.2, "M_r": 29.0, "X_u": 26.9, "Y_v": 35.8, "N_r": 3.5,
+           "D_u": 241.3, "D_v": 503.8, "D_r": 76.9}
+U_REF = 0.5
 
 
-def write_run(root: Path, scenario: str, solver: str) -> Path:
+def backend_record(solver: str) -> dict:
+    """run.json's backend_record; ipopt is the reference of these fixtures."""
+    return {
+        "name": solver, "label": solver, "method": f"{solver}: a test backend", "options": {"tol": 1e-8},
+        "agreement_tol": AGREEMENT_TOL[solver], "approximate": APPROXIMATE[solver], "reference": solver == "ipopt",
+        "capabilities": {"objective_bounds": True, "state_bounds": solver == "ipopt", "multipliers": True, "rti": False},
+        "stats": {"qp_time_s": {"unit": "s", "meaning": "time in the QP solver"}},
+    }
+
+
+def write_run(root: Path, scenario: str, solver: str, old_format: bool = False) -> Path:
     d = root / "runs" / scenario / solver
     d.mkdir(parents=True)
     rows = []
@@ -28,13 +44,18 @@ def write_run(root: Path, scenario: str, solver: str) -> Path:
             "status": None if last else ("ok" if SUCCESS[solver][k] else "Maximum_Iterations_Exceeded"),
             "success": None if last else SUCCESS[solver][k], "J1_star": None, "delta": None,
             "iterations": None if last else ITERATIONS[solver][k], "sdot": None,
+            **({} if old_format else {"stat_qp_time_s": None if last else 0.5 * TIMES[solver][k],
+                                      "ctrl_J_alpha": None if last or k == 2 else 1.5}),
         })
     pd.DataFrame(rows).to_csv(d / "trajectory.csv", index=False)
     pd.DataFrame({"s": [0.0, 1.0], "x": [0.0, 1.0], "y": [0.0, 0.0]}).to_csv(d / "path.csv", index=False)
-    (d / "run.json").write_text(json.dumps({
+    meta = {
         "label": solver, "backend": solver, "scenario": scenario, "solver": solver, "formulation": "ws",
-        "u_ref": 0.5, "force_max": [500, 500, 500], "vs_min": 0.0, "vs_max": 2.0, "dt": DT,
-    }))
+        "u_ref": U_REF, "force_max": [500, 500, 500], "vs_min": 0.0, "vs_max": 2.0, "dt": DT,
+    }
+    if not old_format:
+        meta.update(backend_record=backend_record(solver), vehicle=VEHICLE)
+    (d / "run.json").write_text(json.dumps(meta))
     (d / "summary.json").write_text(json.dumps({
         "steps": 5, "failed_steps": SUCCESS[solver].count(False), "final_path_error": 0.01,
         "rms_path_error_second_half": 0.02 if solver == "ipopt" else 0.03, "mean_surge_last_5s": 0.4,
@@ -42,10 +63,13 @@ def write_run(root: Path, scenario: str, solver: str) -> Path:
     return d
 
 
-def write_results(root: Path) -> Path:
-    """Two backends on one scenario, a solve study, a scaling study, an environment, a benchmark file."""
+def write_results(root: Path, old_format: bool = False) -> Path:
+    """Two backends on one scenario, a solve study, a scaling study, an environment, a benchmark file.
+
+    ``old_format``: as written before backend_record, vehicle, agreement_tol and extra_info.reference existed.
+    """
     for solver in TIMES:
-        write_run(root, "synt-ws", solver)
+        write_run(root, "synt-ws", solver, old_format)
     solves = []
     for solver, gaps in (("ipopt", [0.0, 1e-9]), ("fastqp", [2e-7, None])):
         for step, gap in zip((20, 40), gaps):
@@ -53,7 +77,8 @@ def write_results(root: Path) -> Path:
                            "step": step, "t": step * DT, "status": "ok" if gap is not None else "failed",
                            "success": gap is not None, "solve_time_s": 0.003 if solver == "ipopt" else 0.001,
                            "iterations": 7, "objective": 10.0, "ref_objective": 10.0, "objective_gap_rel": gap,
-                           "u_gap_rel": gap, "kkt": None if gap is None else 1e-9, "agrees": gap is not None})
+                           "u_gap_rel": gap, "kkt": None if gap is None else 1e-9, "agrees": gap is not None,
+                           **({} if old_format else {"agreement_tol": AGREEMENT_TOL[solver]})})
     pd.DataFrame(solves).to_csv(root / "solves.csv", index=False)
     scaling = [{"scenario": "synt-ws", "solver": s, "backend": s, "horizon": N, "steps": 25, "failed_steps": 0,
                 "median_step_s": c * N, "p95_step_s": c * N, "max_step_s": c * N, "median_iterations": 3, "status": ""}
@@ -63,10 +88,14 @@ def write_results(root: Path) -> Path:
         "date_utc": "2026-12-12T00:00:00+00:00", "cpu_model": "Test CPU", "cpu_count": 2, "affinity_cpus": 2,
         "platform": "test", "python": "3.11", "packages": {"casadi": "3.8"}, "git_commit": "abc123", "git_dirty": False,
     }))
+    def extra(solver: str, iterations: int) -> dict:
+        new = {"reference": solver == "ipopt", "agreement_tol": AGREEMENT_TOL[solver]}
+        return {"iterations": iterations, **({} if old_format else new)}
+
     (root / "bench.json").write_text(json.dumps({"machine_info": {}, "benchmarks": [
         {"group": "warm solve: synt-ws", "name": "test_warm[ipopt]", "params": {"config": "ipopt"},
-         "stats": {"median": 0.003, "min": 0.002, "iqr": 0.0005, "rounds": 10}, "extra_info": {"iterations": 5}},
+         "stats": {"median": 0.003, "min": 0.002, "iqr": 0.0005, "rounds": 10}, "extra_info": extra("ipopt", 5)},
         {"group": "warm solve: synt-ws", "name": "test_warm[fastqp]", "params": {"config": "fastqp"},
-         "stats": {"median": 0.0006, "min": 0.0005, "iqr": 0.0001, "rounds": 40}, "extra_info": {"iterations": 2}},
+         "stats": {"median": 0.0006, "min": 0.0005, "iqr": 0.0001, "rounds": 40}, "extra_info": extra("fastqp", 2)},
     ]}))
     return root

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from bench.cli import main
+from tests.helpers import SCENARIOS
 
 BASE = """
 [path]
@@ -162,7 +163,7 @@ def test_simulate_writes_the_documented_files(tmp_path, capsys):
 
 
 def test_theorem1_json_one_object_per_case(capsys):
-    scenario = str(Path(__file__).resolve().parent.parent / "scenarios" / "paper-ws.toml")
+    scenario = str(SCENARIOS / "paper-ws.toml")
     assert main(["theorem1", scenario, "--epsilon", "10", "--epsilon", "1e6", "--json"]) == 0
     cases = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert [c["epsilon"] for c in cases] == [10.0, 1e6]

@@ -6,13 +6,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from bench.metrics import increases
-from bench.metrics import convergence_time, integrated_path_error
+from bench.metrics import monotonicity, settling_time, trapezoid
 from bench.cli import main
 from bench.closed_loop import ClosedLoopLog, run_closed_loop
-from problems.mompc import build_problem
+from problems.build import build_problem
 from problems.scenario import parse_scenario
-from solvers.ipopt import IpoptSolver
+from solvers import make_solver
 
 PATHS = {
     "sinusoid": ({"type": "sinusoid"}, [0.5, 0, 0, 0, 0, 0]),
@@ -33,7 +32,7 @@ def _scenario(path, state, **mpc):
 def test_every_path_and_preset_runs_and_approaches_the_path(kind, formulation, conventions):
     path, state = PATHS[kind]
     pb = build_problem(_scenario(path, state, formulation=formulation, conventions=conventions))
-    log = run_closed_loop(pb, IpoptSolver())
+    log = run_closed_loop(pb, make_solver("ipopt"))
     assert all(r["success"] for r in log.rows[:-1]), [r["status"] for r in log.rows if not r.get("success", True)]
     err = [pb.path_error(np.array([r[k] for k in ("x", "y", "psi", "u", "v", "r", "s")])) for r in log.rows]
     assert err[-1] < 0.05 and err[-1] < err[0]
@@ -43,7 +42,7 @@ def test_second_order_path_dynamics_closed_loop():
     """(39): the loop converges and ṡ, now a state, respects the forward-motion bound."""
     path, state = PATHS["sinusoid"]
     pb = build_problem(_scenario(path, state, path_dynamics="second-order"))
-    log = run_closed_loop(pb, IpoptSolver())
+    log = run_closed_loop(pb, make_solver("ipopt"))
     assert all(r["success"] for r in log.rows[:-1])
     sdot = log.column("sdot")
     assert np.all(sdot >= 0.0) and sdot[-1] > 0.1
@@ -91,11 +90,13 @@ def _fake_log(errors):
 
 def test_convergence_metrics_on_known_errors():
     log = _fake_log([0.5, 0.2, 0.04, 0.06, 0.01, 0.0])
-    assert convergence_time(log, 0.05) == pytest.approx(0.4)
-    assert convergence_time(_fake_log([0.5, 0.1, 0.06]), 0.05) is None
-    assert integrated_path_error(log) == pytest.approx(0.1 * (0.35 + 0.12 + 0.05 + 0.035 + 0.005))
-    assert increases(np.array([5.0, 4.0, 4.5, 1.0, 1.0])) == (1, pytest.approx(0.125))
-    assert increases(np.array([3.0, 2.0, 1.0])) == (0, 0.0)
+    assert settling_time(log.column("t"), log.path_errors(), 0.05) == pytest.approx(0.4)
+    short = _fake_log([0.5, 0.1, 0.06])
+    assert settling_time(short.column("t"), short.path_errors(), 0.05) is None
+    assert trapezoid(log.column("t"), log.path_errors()) == pytest.approx(0.1 * (0.35 + 0.12 + 0.05 + 0.035 + 0.005))
+    rising = monotonicity(np.array([5.0, 4.0, 4.5, 1.0, 1.0]))
+    assert (rising.violations, rising.largest_relative_increase) == (1, pytest.approx(0.125))
+    assert monotonicity(np.array([3.0, 2.0, 1.0])).violations == 0
 
 
 def test_reproduce_writes_claims_figures_and_report(tmp_path):

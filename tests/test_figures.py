@@ -91,7 +91,7 @@ def test_load_run_parses_cells(runs: list[Run]) -> None:
     assert lo.meta["formulation"] == "lo"
     assert lo.failed.sum() == 1 and lo.failed[5]
     assert ws.failed.sum() == 1 and ws.failed[7]
-    assert lo.traj["success"].iloc[-1] is None  # empty cell on the last row
+    assert lo.traj["success"].iloc[-1] is pd.NA  # empty cell on the last row (nullable "boolean")
     assert np.isnan(lo.traj["Fu"].iloc[-1])
     assert ws.traj["J1_star"].isna().all()
     assert list(lo.path.columns) == ["s", "x", "y"]

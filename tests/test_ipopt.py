@@ -9,9 +9,9 @@ from bench.closed_loop import run_closed_loop
 from bench.kkt import kkt_report
 from bench.metrics import summarize
 from bench.theorem1 import theorem1_case
-from problems.mompc import build_problem
+from problems.build import build_problem
 from problems.ocp import Guess, Scalarization
-from solvers.ipopt import IpoptSolver
+from solvers import make_solver
 from tests.helpers import problem_for
 
 TIGHT = {"tol": 1e-10}
@@ -22,7 +22,7 @@ SCENARIOS = ["paper-ws", "paper-lo", "authors-ws", "authors-lo", "circle-ws", "l
 def test_solutions_satisfy_kkt_computed_from_the_problem(name):
     pb = problem_for(name)
     z0, P, cold = pb.start()
-    solver = IpoptSolver(TIGHT)
+    solver = make_solver("ipopt", TIGHT)
     a = pb.logistic_alpha(z0[:7])
     ws = Scalarization((a, 1 - a))
     r = solver.solve(pb.ocp, z0, P, ws, cold)
@@ -56,7 +56,7 @@ def test_second_order_path_dynamics_kkt_and_state_bound(name):
     pb = _second_order(name)
     z0, P, cold = pb.start()
     assert pb.ocp.nx == 8 and z0[7] == 0.0
-    solver = IpoptSolver(TIGHT)
+    solver = make_solver("ipopt", TIGHT)
     for scal in (Scalarization((0.6, 0.4)), Scalarization((1.0, 0.0))):
         r = solver.solve(pb.ocp, z0, P, scal, cold)
         assert r.success
@@ -71,7 +71,7 @@ def test_second_order_state_bound_is_checked_by_the_kkt_residual():
     pb = build_problem(pb.scenario.with_(conventions=replace(pb.scenario.conventions, vs_max=0.3)))
     z0, P, cold = pb.start()
     scal = Scalarization((0.6, 0.4))
-    r = IpoptSolver(TIGHT).solve(pb.ocp, z0, P, scal, cold)
+    r = make_solver("ipopt", TIGHT).solve(pb.ocp, z0, P, scal, cold)
     assert r.success and np.isclose(r.Z[1:, 7], 0.3, atol=1e-7).any()
     assert kkt_report(pb.ocp, z0, P, scal, r.U).worst <= 1e-6
     assert kkt_report(pb.ocp, z0, P, scal, r.U, active_tol=0.0).worst > 1e-4
@@ -81,7 +81,7 @@ def test_kkt_check_rejects_a_point_that_leaves_the_objective_bound_slack():
     """The LO optimum for a slightly smaller δ is no KKT point for δ: J1 is slack there, so ν = 0."""
     pb = problem_for("paper-lo")
     z0, P, cold = pb.start()
-    solver = IpoptSolver(TIGHT)
+    solver = make_solver("ipopt", TIGHT)
     r1 = solver.solve(pb.ocp, z0, P, Scalarization((1.0, 0.0)), cold)
     delta = pb.scenario.lo_delta(r1.J[0])
     r = solver.solve(pb.ocp, z0, P, Scalarization((0.0, 1.0), ((0, delta - 0.02),)), Guess(r1.Z, r1.U))
@@ -96,7 +96,7 @@ def test_kkt_check_can_fail():
     pb = problem_for("paper-ws")
     z0, P, cold = pb.start()
     ws = Scalarization((0.7, 0.3))
-    r = IpoptSolver(TIGHT).solve(pb.ocp, z0, P, ws, cold)
+    r = make_solver("ipopt", TIGHT).solve(pb.ocp, z0, P, ws, cold)
     U = r.U.copy()
     U[3, 2] = np.clip(U[3, 2] + 1.0, -500, 500)
     assert kkt_report(pb.ocp, z0, P, ws, U).worst > 1e-4
@@ -105,7 +105,7 @@ def test_kkt_check_can_fail():
 
 def test_closed_loop_paper_ws_converges_within_bounds():
     pb = problem_for("paper-ws")
-    log = run_closed_loop(pb, IpoptSolver())
+    log = run_closed_loop(pb, make_solver("ipopt"))
     s = summarize(log)
     assert s["steps"] == 200 and s["failed_steps"] == 0
     assert s["final_path_error"] < 0.01
@@ -117,7 +117,7 @@ def test_closed_loop_paper_ws_converges_within_bounds():
 
 @pytest.mark.parametrize("name,epsilon", [("paper-lo", 1000.0), ("authors-lo", 1000.0), ("paper-ws", 10.0)])
 def test_theorem1_active_case(name, epsilon):
-    case = theorem1_case(problem_for(name), IpoptSolver(TIGHT), epsilon)
+    case = theorem1_case(problem_for(name), make_solver("ipopt", TIGHT), epsilon)
     assert case["lo_success"] and case["active"] and case["nu"] > 0
     assert case["alpha"] == pytest.approx(case["nu"] / (1 + case["nu"]))
     assert case["kkt_ws_at_lo"] <= 1e-6
@@ -129,7 +129,7 @@ def test_theorem1_active_case(name, epsilon):
 
 
 def test_theorem1_inactive_case():
-    case = theorem1_case(problem_for("paper-lo"), IpoptSolver(TIGHT), 1e5)
+    case = theorem1_case(problem_for("paper-lo"), make_solver("ipopt", TIGHT), 1e5)
     assert case["lo_success"] and not case["active"]
     assert case["nu"] == pytest.approx(0.0, abs=1e-8) and case["alpha"] == pytest.approx(0.0, abs=1e-8)
     assert case["J1"] < case["delta"]
@@ -141,14 +141,14 @@ def test_nan_state_is_a_failure_status_not_an_exception():
     z0, P, cold = pb.start()
     z0 = z0.copy()
     z0[1] = np.nan
-    r = IpoptSolver().solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)
+    r = make_solver("ipopt").solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)
     assert not r.success and r.status
 
 
 def test_infeasible_bound_is_a_failure_status():
     pb = problem_for("paper-lo")
     z0, P, cold = pb.start()
-    solver = IpoptSolver({"max_iter": 100})
+    solver = make_solver("ipopt", {"max_iter": 100})
     r1 = solver.solve(pb.ocp, z0, P, Scalarization((1.0, 0.0)), cold)
     r = solver.solve(pb.ocp, z0, P, Scalarization((0.0, 1.0), ((0, 0.5 * r1.J[0]),)), Guess(r1.Z, r1.U))
     assert not r.success
@@ -157,7 +157,7 @@ def test_infeasible_bound_is_a_failure_status():
 
 def test_failed_solves_never_stop_the_loop():
     pb = problem_for("paper-lo")
-    log = run_closed_loop(pb, IpoptSolver({"max_iter": 1}), steps=5)
+    log = run_closed_loop(pb, make_solver("ipopt", {"max_iter": 1}), steps=5)
     assert len(log.rows) == 6
     assert all(not r["success"] and r["status"].startswith("stage 1") for r in log.rows[:-1])
     for r in log.rows[:-1]:  # the fallback input is clipped to the bounds

@@ -6,7 +6,7 @@ import pytest
 
 from problems.integrators import rk4
 from problems.manifold import feedforward_forces, speed_rate, zpe_state
-from problems.mompc import build_problem
+from problems.build import build_problem
 from problems.paths import make_path
 from problems.scenario import parse_scenario
 from problems.vehicle import Vehicle, vehicle_ode

@@ -8,8 +8,8 @@ import pytest
 
 from bench import metrics
 from bench.closed_loop import run_closed_loop, write_run
-from bench.metrics import metrics_from_files, metrics_from_table, summarize
-from solvers.ipopt import IpoptSolver
+from bench.metrics import metrics_from_files, metrics_from_table, settling_time
+from solvers import make_solver
 from tests.helpers import problem_for
 
 DT = 0.01
@@ -100,14 +100,14 @@ def test_csv_round_trip_and_second_order_speed(tmp_path):
 
 
 def test_log_and_result_files_agree(tmp_path):
-    """summarize(log) and the metrics from the written files alone are the same numbers."""
+    """log.metrics() and the metrics from the written files alone are the same numbers."""
     pb = problem_for("paper-lo")
-    log = run_closed_loop(pb, IpoptSolver(), steps=15)
-    summary = summarize(log)
+    log = run_closed_loop(pb, make_solver("ipopt"), steps=15)
+    summary = log.metrics()
     write_run(log, tmp_path)
     assert metrics_from_files(tmp_path) == summary
-    assert summary["convergence_time_s"] == metrics.convergence_time(log, metrics.CONVERGED_M)
-    assert summary["integrated_path_error"] == pytest.approx(metrics.integrated_path_error(log))
+    assert summary["convergence_time_s"] == settling_time(log.column("t"), log.path_errors(), metrics.CONVERGED_M)
+    assert summary["integrated_path_error"] == pytest.approx(metrics.trapezoid(log.column("t"), log.path_errors()))
     assert summary["J1_star_final"] == pytest.approx(log.rows[-2]["J1_star"])
     for key in ("steps", "failed_steps", "final_path_error", "rms_path_error_second_half", "mean_surge_last_5s",
                 "max_abs_force", "min_vs", "median_solve_time_s", "p95_solve_time_s", "max_solve_time_s"):

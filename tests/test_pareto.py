@@ -8,7 +8,7 @@ import pytest
 
 from bench.pareto import COLUMNS, pareto_study, polyline_distance, write_pareto_csv
 from reports.pareto import load_pareto, plot_pareto
-from solvers.ipopt import IpoptSolver
+from solvers import make_solver
 from tests.helpers import problem_for
 
 # Measured at N = 5 with 9 points a trace: interior front gaps ≤ 4e-10 (paper-ws, circle-ws).
@@ -17,7 +17,7 @@ FRONT_GAP_TOL = 1e-6
 
 @lru_cache(maxsize=None)
 def study(name: str):
-    return pareto_study(problem_for(name, horizon=5), IpoptSolver({"tol": 1e-10}), n_lo=9, n_ws=9)
+    return pareto_study(problem_for(name, horizon=5), make_solver("ipopt", {"tol": 1e-10}), n_lo=9, n_ws=9)
 
 
 @pytest.mark.parametrize("name", ["paper-ws", "circle-ws"])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from typing import Callable
 
 import casadi as ca
 import numpy as np
@@ -161,6 +162,145 @@ def test_waypoints_mx_and_float_agree_with_sx(spline) -> None:
         for a, b in zip(f(t), f_mx(t)):
             np.testing.assert_allclose(a.full(), b.full(), atol=1e-12)
         np.testing.assert_allclose(position(path, t), f(t)[0].full().ravel(), atol=1e-12)
+
+
+# -- Evaluation of the spline: one segment found by bisection, not a chain over all of them.
+
+def reference_spline(points) -> tuple[np.ndarray, Callable[[float], list[np.ndarray]]]:
+    """(knots, s -> [p, dp, ddp, dddp]) from the definition, independently of problems.paths.
+
+    Natural cubic spline (scipy) in cumulative chord length; segment i holds
+    t_i <= s < t_{i+1}; outside [t_0, t_n) the straight line along the end tangent.
+    """
+    pts = np.asarray(points, dtype=float)
+    knots = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))))
+    spline = CubicSpline(knots, pts, bc_type="natural")
+
+    def evaluate(s: float) -> list[np.ndarray]:
+        if knots[0] <= s < knots[-1]:
+            return [spline(s, order) for order in range(4)]
+        end = knots[0] if s < knots[0] else knots[-1]
+        p_end, dp_end = spline(end), spline(end, 1)
+        return [p_end + (s - end) * dp_end, dp_end, np.zeros(2), np.zeros(2)]
+
+    return knots, evaluate
+
+
+def irregular_points(n: int, seed: int = 3) -> list[list[float]]:
+    """n points with uneven spacing (0.05 to 3) and sharp turns."""
+    rng = np.random.default_rng(seed)
+    steps = rng.uniform(0.05, 3.0, n - 1)[:, None] * np.exp(1j * rng.uniform(-2.0, 2.0, n - 1).cumsum())[:, None]
+    z = np.concatenate(([0.0], np.cumsum(steps)))
+    return np.column_stack([z.real, z.imag]).tolist()
+
+
+def spline_samples(knots: np.ndarray) -> list[float]:
+    """Every knot, the doubles either side of it, segment midpoints, and both sides beyond the ends."""
+    inside = [*knots, *np.nextafter(knots, -np.inf), *np.nextafter(knots, np.inf), *(0.5 * (knots[:-1] + knots[1:]))]
+    t0, tn = knots[0], knots[-1]
+    return [*inside, t0 - 1e-9, t0 - 0.5, t0 - 40.0, tn + 1e-9, tn + 0.5, tn + 40.0, tn + 1e4]
+
+
+@pytest.mark.parametrize("points", [POINTS, irregular_points(40)], ids=["5 points", "40 irregular points"])
+def test_waypoints_match_reference_spline_with_derivatives(points) -> None:
+    path = make_path({"type": "waypoints", "points": points})
+    knots, reference = reference_spline(points)
+    samples = spline_samples(knots)
+    expected = [reference(s) for s in samples]
+    scale = [max(1.0, max(np.abs(e[order]).max() for e in expected)) for order in range(4)]
+    s_mx = ca.MX.sym("s")
+    f_sx, f_mx = path_function(path), ca.Function("path_mx", [s_mx], list(path_derivatives(path, s_mx)))
+    for s, exp in zip(samples, expected):
+        for f in (f_sx, f_mx):
+            for order, value in enumerate(f(s)):
+                np.testing.assert_allclose(value.full().ravel(), exp[order], rtol=1e-12, atol=1e-12 * scale[order],
+                                           err_msg=f"{f.name()}: order {order} at s={s!r}")
+        np.testing.assert_allclose(position(path, s), exp[0], rtol=1e-12, atol=1e-12 * scale[0], err_msg=f"float s={s!r}")
+        # The straight pieces are exactly straight (values, not just within the tolerance).
+        if not knots[0] <= s < knots[-1]:
+            _, _, ddp, dddp = f_sx(s)
+            np.testing.assert_array_equal(ddp.full(), 0.0)
+            np.testing.assert_array_equal(dddp.full(), 0.0)
+
+
+def test_waypoints_second_order_ad_through_segment_selection() -> None:
+    """Reverse and forward AD of a function of p(s(x)) agree with the chain rule on the reference.
+
+    The segment choice is piecewise constant in s: no derivative of the lookup may
+    appear in the graphs (it would be zero at best, and costly at every order).
+    """
+    points = irregular_points(25, seed=7)
+    path = make_path({"type": "waypoints", "points": points})
+    knots, reference = reference_spline(points)
+    x = ca.SX.sym("x", 2)
+    s = x[0] + 0.5 * x[1] ** 2
+    p = path.position(s)
+    g = ca.sumsqr(p)
+    grad, hess = ca.gradient(g, x), ca.hessian(g, x)[0]
+    jac3 = ca.jacobian(ca.jacobian(ca.jacobian(p, x), x), x)  # forward over forward over forward
+    for expr in (grad, hess, jac3):
+        assert "fwd" not in str(expr) and "adj" not in str(expr)
+    f = ca.Function("f", [x], [grad, hess])
+    for s_value in [*knots[1:-1], *(0.5 * (knots[:-1] + knots[1:])), -2.0, knots[-1] + 3.0]:
+        xv = np.array([s_value - 0.5 * 0.8**2, 0.8])
+        p0, p1, p2, _ = reference(s_value)
+        dg, ddg = 2 * p0 @ p1, 2 * (p1 @ p1 + p0 @ p2)
+        ds, dds = np.array([1.0, xv[1]]), np.array([[0.0, 0.0], [0.0, 1.0]])
+        grad_v, hess_v = (v.full() for v in f(xv))
+        np.testing.assert_allclose(grad_v.ravel(), dg * ds, rtol=1e-10, atol=1e-10 * max(1.0, abs(dg)))
+        np.testing.assert_allclose(hess_v, ddg * np.outer(ds, ds) + dg * dds, rtol=1e-10,
+                                   atol=1e-10 * max(1.0, abs(ddg), abs(dg)))
+
+
+def test_waypoints_compiled_code_agrees(tmp_path, monkeypatch) -> None:
+    from solvers.compiled import compile_function
+
+    monkeypatch.setenv("MOMPC_CACHE_DIR", str(tmp_path))
+    path = make_path({"type": "waypoints", "points": irregular_points(30)})
+    f = path_function(path)
+    compiled = compile_function(f)
+    if compiled is None:
+        pytest.skip("no C compiler")
+    for s in spline_samples(path.knots):
+        for a, b in zip(f(s), compiled(s)):
+            np.testing.assert_array_equal(a.full(), b.full())
+
+
+def _sinusoid_waypoints(n: int) -> list[list[float]]:
+    x = 0.5 * np.arange(n)
+    return np.column_stack([x, 2.0 * np.sin(0.05 * x)]).tolist()
+
+
+def _waypoints_problem(n: int):
+    from problems.build import build_problem
+    from problems.scenario import parse_scenario
+
+    return build_problem(parse_scenario({
+        "path": {"type": "waypoints", "points": _sinusoid_waypoints(n)},
+        "mpc": {"formulation": "ws", "horizon": 10},
+        "initial": {"state": [0.0, -0.5, 0.0, 0.0, 0.0, 0.0]},
+    }))
+
+
+def _graph_size(pb) -> int:
+    """SX nodes of the OCP's dynamics and residual functions, where every use of the path sits."""
+    funs = [pb.ocp.dynamics, *(f for obj in pb.ocp.objectives for f in (obj.stage_residual, obj.terminal_residual))]
+    return sum(f.n_nodes() for f in funs)
+
+
+def test_waypoints_1000_points_bounded_graph_and_ipopt_solves() -> None:
+    from problems.ocp import Scalarization
+    from solvers import make_solver
+
+    small, large = _waypoints_problem(100), _waypoints_problem(1000)
+    # A chain over the segments would make these ten times larger; the lookup keeps them equal.
+    assert _graph_size(large) < 1.5 * _graph_size(small)
+    assert path_function(large.scenario.path).n_nodes() < 1.5 * path_function(small.scenario.path).n_nodes()
+    assert large.ocp.N == 10
+    z0, P, guess = large.start()
+    result = make_solver("ipopt").solve(large.ocp, z0, P, Scalarization((0.5, 0.5)), guess)
+    assert result.success, result.status
+    assert np.isfinite(result.J).all()
 
 
 @pytest.mark.parametrize("spec", SPECS, ids=lambda spec: str(spec))

@@ -41,7 +41,7 @@ def test_closed_loop_table_every_cell(results):
         assert row["max_ms"] == pytest.approx(1e3 * times.max())
     assert ip["median_iterations"] == 6 and fq["median_iterations"] == 3
     assert ip["rms_path_error_m"] == 0.02 and fq["rms_path_error_m"] == 0.03
-    assert ip["speedup_vs_ipopt"] == 1.0 and fq["speedup_vs_ipopt"] == pytest.approx(2.0)  # medians 2 ms and 1 ms
+    assert ip["speedup_vs_reference"] == 1.0 and fq["speedup_vs_reference"] == pytest.approx(2.0)  # medians 2 ms and 1 ms
     assert ip["scenario"] == fq["scenario"] == "synt-ws"
 
 
@@ -78,7 +78,7 @@ def test_report_files_and_rendered_cells(results, tmp_path):
 def test_benchmark_table_ratio_in_the_same_group(results):
     t = benchmark_table(results.benchmarks).set_index("solver")
     assert t.loc["ipopt", "median_ms"] == pytest.approx(3.0) and t.loc["fastqp", "median_ms"] == pytest.approx(0.6)
-    assert t.loc["fastqp", "speedup_vs_ipopt"] == pytest.approx(5.0) and t.loc["ipopt", "speedup_vs_ipopt"] == 1.0
+    assert t.loc["fastqp", "speedup_vs_reference"] == pytest.approx(5.0) and t.loc["ipopt", "speedup_vs_reference"] == 1.0
     assert t.loc["fastqp", "extra_iterations"] == 2 and t.loc["fastqp", "rounds"] == 40
 
 

@@ -7,18 +7,48 @@ import pytest
 from bench.closed_loop import run_closed_loop
 from bench.kkt import kkt_report
 from bench.theorems import error_norms, theorem3_check
-from problems.error_dynamics import (
-    error_control, from_error, printed_error_control, printed_error_kinematics, to_error,
-)
+from problems.error_dynamics import NE, error_control, from_error, to_error
 from problems.errors import ScenarioError
 from problems.manifold import zpe_state
-from problems.mompc import augmented_ode
+from problems.paths import Path
+from problems.problem import augmented_ode
 from problems.ocp import Scalarization
 from problems.scenario import parse_scenario
-from solvers.ipopt import IpoptSolver
+from solvers import make_solver
+from problems.vehicle import Vehicle
 from tests.helpers import problem_for
 
 RNG = np.random.default_rng(5)
+
+
+# The printed forms of (35) and (36), written out as the text gives them, to check the project's
+# error dynamics (derived by AD) against.
+def printed_error_control(vehicle: Vehicle, path: Path, z: ca.SX, omega: ca.SX) -> ca.SX:
+    """τ̃ as printed in (35), with p_v = ṗ_v = 0 (9b) and M_ṙ for the printed M_v̇ of τ̃_3 (docs/paper.md, item 1)."""
+    V = vehicle
+    _, _, pt, ut, vt, rt, s, sdot = ca.vertsplit(z)
+    s_, sd_, sdd_ = ca.SX.sym("s"), ca.SX.sym("sd"), ca.SX.sym("sdd")
+    nu_p = zpe_state(path, s_, sd_)[3:6]
+    nu_dot = ca.jacobian(nu_p, s_) * sd_ + ca.jacobian(nu_p, sd_) * sdd_
+    ref = ca.Function("ref", [s_, sd_, sdd_], [nu_p, nu_dot])
+    (pu, pv, pr), (dpu, dpv, dpr) = (ca.vertsplit(a) for a in ref(s, sdot, omega[3]))
+    u = ut + pu * ca.cos(pt) - pv * ca.sin(pt)
+    v = vt + pu * ca.sin(pt) + pv * ca.cos(pt)
+    r = rt + pr
+    return ca.vertcat(
+        omega[0] / V.M_u + V.M_v / V.M_u * v * r - V.X_u / V.M_u * u - V.D_u / V.M_u * u * ca.fabs(u)
+        - (dpu * ca.cos(pt) + pu * ca.sin(pt) * rt - dpv * ca.sin(pt) + pv * ca.cos(pt) * rt),
+        omega[1] / V.M_v - V.M_u / V.M_v * u * r - V.Y_v / V.M_v * v - V.D_v / V.M_v * v * ca.fabs(v)
+        - (dpu * ca.sin(pt) - pu * ca.cos(pt) * rt + dpv * ca.cos(pt) + pv * ca.sin(pt) * rt),
+        omega[2] / V.M_r - (V.M_v - V.M_u) / V.M_r * u * v - V.N_r / V.M_r * r
+        - V.D_r / V.M_r * r * ca.fabs(r) - dpr,
+    )
+
+
+def printed_error_kinematics(z: ca.SX, p_r: ca.SX) -> ca.SX:
+    """(d/dt)(x̃, ỹ, ψ̃) of (36): (p_r ỹ − ũ + ỹ r̃, −p_r x̃ − ṽ − x̃ r̃, −r̃)."""
+    xt, yt, _, ut, vt, rt = ca.vertsplit(z[:NE])
+    return ca.vertcat(p_r * yt - ut + yt * rt, -p_r * xt - vt - xt * rt, -rt)
 
 
 def _random_states(n: int) -> np.ndarray:
@@ -77,7 +107,7 @@ def test_terminal_constrained_ocp_solved_by_ipopt(name, scal):
     xi = pb.initial_xi()
     z0 = pb.augment(xi, 0.0)
     P = pb.stage_parameters(xi[6])
-    r = IpoptSolver({"tol": 1e-10}).solve(pb.ocp, z0, P, scal, pb.cold_start(z0, P))
+    r = make_solver("ipopt", {"tol": 1e-10}).solve(pb.ocp, z0, P, scal, pb.cold_start(z0, P))
     assert r.success, r.status
     assert np.max(np.abs(r.Z[-1, :6])) < 1e-8  # ξ̃_N = 0
     # The predicted plant states reach the manifold: ξ̃ = 0 of T⁻¹(z_N) in the plant coordinates.
@@ -87,17 +117,17 @@ def test_terminal_constrained_ocp_solved_by_ipopt(name, scal):
 
 
 def test_lo_closed_loop_converges_with_theorem3(lo):
-    log = run_closed_loop(lo, IpoptSolver(), steps=40)
+    log = run_closed_loop(lo, make_solver("ipopt"), steps=40)
     assert all(r["success"] for r in log.rows[:-1]), {r["status"] for r in log.rows[:-1]}
     e = error_norms(log)
     assert e[-1] < 0.02 * e[0]
-    eps = log.column("stat_epsilon")[:-1]
+    eps = log.column("ctrl_epsilon")[:-1]
     assert np.all(eps[np.isfinite(eps)] >= 0.0)  # the rule's ε, clamped at 0
 
 
 def test_ws_closed_loop_with_alpha_subproblem_converges():
     pb = problem_for("paper-ws-terminal")
-    log = run_closed_loop(pb, IpoptSolver(), steps=30)
+    log = run_closed_loop(pb, make_solver("ipopt"), steps=30)
     assert all(r["success"] for r in log.rows[:-1])
     e = error_norms(log)
     assert e[-1] < 0.1 * e[0]
@@ -105,14 +135,14 @@ def test_ws_closed_loop_with_alpha_subproblem_converges():
     assert np.all((alpha >= 0) & (alpha <= 1))
     # Where (28) was solved and feasible, the applied J_W is within J_α.
     J_W = alpha * log.column("J1")[:-1] + (1 - alpha) * log.column("J2")[:-1]
-    J_alpha, ok = log.column("stat_J_alpha")[:-1], log.column("stat_alpha_feasible")[:-1] == 1
+    J_alpha, ok = log.column("ctrl_J_alpha")[:-1], log.column("ctrl_alpha_feasible")[:-1] == 1
     assert np.all(J_W[ok] <= J_alpha[ok] + 1e-6 * np.maximum(1, np.abs(J_alpha[ok])))
 
 
 def test_theorem3_holds_where_its_terminal_controller_is_exact():
     """Π̃ = {ξ̃ = 0, ṡ = 0}: κ = 0 keeps it exactly, so Assumption 4 holds and J1 must not increase."""
     pb = problem_for("paper-lo-terminal", terminal="rest")
-    log = run_closed_loop(pb, IpoptSolver(), steps=40)
+    log = run_closed_loop(pb, make_solver("ipopt"), steps=40)
     rep = theorem3_check(log)
     assert rep["failed_steps"] == 0 and rep["max_shift_terminal_error"] < 1e-8
     assert rep["J1"]["violations"] == 0, rep["J1"]

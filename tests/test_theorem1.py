@@ -20,8 +20,7 @@ import pytest
 from bench.serialize import dumps
 from bench.theorem1 import format_case, format_spread, nu_spread, proof_epsilons, theorem1_case
 from problems.errors import ScenarioError
-from solvers import available_solvers, make_solver
-from solvers.ipopt import IpoptSolver
+from solvers import backends, make_solver
 from tests.helpers import problem_for
 
 TIGHT = {"tol": 1e-10}
@@ -29,7 +28,7 @@ BIASED = {"pmp-newton", "pmp-cgmres"}  # log-barrier bias: 1e-4 relative
 UNCHECKED = {"sqp-cvxpy-osqp"}  # fails LO stage 1 (see the module docstring)
 BARRIER = {"gamma": 1e-8}
 SCENARIOS = ["paper-ws", "circle-ws"]
-OTHERS = [n for n in available_solvers() if n != "ipopt" and n not in UNCHECKED]
+OTHERS = [n for n, b in backends().items() if b.availability() is None and n != "ipopt" and n not in UNCHECKED]
 
 
 def rtol(backend: str) -> float:
@@ -43,7 +42,7 @@ def problem(name: str):
 
 @lru_cache(maxsize=None)
 def epsilons(name: str) -> tuple[float, ...]:
-    return tuple(proof_epsilons(problem(name), IpoptSolver(TIGHT)))
+    return tuple(proof_epsilons(problem(name), make_solver("ipopt", TIGHT)))
 
 
 @lru_cache(maxsize=None)
@@ -149,7 +148,7 @@ class _DropNu:
     name = "ipopt-without-nu"
 
     def __init__(self):
-        self.inner = IpoptSolver(TIGHT)
+        self.inner = make_solver("ipopt", TIGHT)
 
     def solve(self, *args):
         r = self.inner.solve(*args)

@@ -3,7 +3,8 @@
 import numpy as np
 
 from bench.closed_loop import ClosedLoopLog
-from bench.theorems import MONOTONE_RTOL, monotonicity, theorem2_check, theorem3_check
+from bench.metrics import MONOTONE_RTOL, monotonicity
+from bench.theorems import theorem2_check, theorem3_check
 from tests.helpers import problem_for
 
 

@@ -1,0 +1,49 @@
+"""Output paths that stay inside the output directory.
+
+A name read from a result file (a scenario, a label) never becomes a path as it is:
+:func:`slug` reduces it to letters, digits, ``.``, ``-`` and ``_`` (no leading dot, at most
+80 characters), :class:`OutDir` hands out each slug once per report, and every path it
+returns is checked, after resolving links, to lie inside the resolved output directory;
+anything else raises :class:`reports.read.ResultFileError`.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from reports.read import ResultFileError
+
+_UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def slug(name: str, fallback: str = "x") -> str:
+    """``name`` as a safe file-name part: unsafe runs become ``_``, leading dots go, at most 80 characters."""
+    s = _UNSAFE.sub("_", str(name)).lstrip(".")[:80]
+    return s if s.strip("._-") else fallback
+
+
+class OutDir:
+    """The resolved output directory; :meth:`path` refuses anything outside it."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root).resolve()
+        self._slugs: dict[str, str] = {}
+
+    def path(self, *parts: str) -> Path:
+        """``root / parts...``, resolved; ResultFileError unless it lies inside ``root``."""
+        p = self.root.joinpath(*parts).resolve()
+        if p != self.root and self.root not in p.parents:
+            raise ResultFileError(p, "output path", f"lies outside the output directory {self.root}; refused")
+        return p
+
+    def slug(self, name: str) -> str:
+        """The slug of ``name``, distinct from the slugs of every other name seen by this directory."""
+        if name not in self._slugs:
+            base = slug(name)
+            taken = set(self._slugs.values())
+            s, n = base, 2
+            while s in taken:
+                s, n = f"{base}-{n}", n + 1
+            self._slugs[name] = s
+        return self._slugs[name]
