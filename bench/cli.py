@@ -74,6 +74,8 @@ def _all() -> list[str]:
 
 def _output_dir(value: str, probe: str) -> Path:
     """Create the output directory and try its first file up front: a bad --out fails before any work."""
+    if not value.strip():
+        raise ScenarioError("--out", "must name a directory (got an empty path)")
     out = Path(value)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -96,7 +98,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     log = run_closed_loop(problem, solver, progress=stderr_progress(scenario.name))
     summary = write_run(log, out, config.record(scenario.solver_options))
     print(dumps(summary, indent=2))
-    return 0
+    counts = ", ".join(f"{n} {word}" for word, n in sorted(log.status_counts().items()))
+    print(f"{config.label}: run {log.status}, {summary['steps']} steps, {summary['failed_steps']} failed "
+          f"(statuses: {counts})", file=sys.stderr)
+    return 1 if args.strict and (summary["failed_steps"] or log.status != "completed") else 0
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
@@ -204,6 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--json", action="store_true", help="print one JSON object")
         else:
             p.add_argument("--out", required=True, help="output directory")
+            p.add_argument("--strict", action="store_true", help="exit 1 if any step failed or the run diverged")
         p.set_defaults(fn=fn)
     p = sub.add_parser("theorem1", help="Theorem 1 (WS/LO dual-weight equivalence) at the initial state")
     p.add_argument("scenario", help="scenario file (TOML) or built-in scenario name")

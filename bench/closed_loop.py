@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path as FsPath
@@ -12,7 +13,7 @@ import pandas as pd
 
 from bench.controller import MOMPCController
 from bench.metrics import metrics_from_table, path_error_column
-from bench.serialize import write_csv, write_json
+from bench.serialize import dumps, write_csv, write_json
 from problems.plant import Plant
 from problems.problem import MOMPCProblem
 from solvers import Solver
@@ -32,6 +33,7 @@ class ClosedLoopLog:
     problem: MOMPCProblem
     solver: str
     rows: list[dict]
+    status: str = "completed"  # how the run ended: RUN_STATUSES
 
     def state(self, k: int) -> tuple[np.ndarray, float]:
         """(ξ measured at t_k, the path input applied before it: v_s⁻, 0 at k = 0)."""
@@ -74,6 +76,40 @@ class ClosedLoopLog:
         """The summary.json fields (docs/formats.md; the added ones in docs/validation.md)."""
         return metrics_from_table(self.table(), self.meta(), self.problem.path_point)
 
+    def status_counts(self) -> dict[str, int]:
+        """How many steps ended with each status word (its text up to the first ':')."""
+        counts: dict[str, int] = {}
+        for row in self.rows[:-1]:
+            word = str(row.get("status", "")).split(":")[0]
+            counts[word] = counts.get(word, 0) + 1
+        return counts
+
+
+# Guards of every closed-loop step (docs/formats.md): a step that breaks one ends the run with its status
+# (bench.metrics.RUN_STATUSES).
+BOUND_RTOL = 1e-9  # an applied input beyond its bound by more than this (relative to max(1, |bound|))
+DIVERGENCE_FACTOR, DIVERGENCE_MARGIN_M = 10.0, 5.0  # path error bound: 10 × the initial distance + 5 m
+
+
+def divergence_bound(problem: MOMPCProblem) -> float:
+    """The path error beyond which a run counts as diverged: 10 × the initial distance + 5 m."""
+    return DIVERGENCE_FACTOR * problem.path_error(problem.initial_xi()) + DIVERGENCE_MARGIN_M
+
+
+def _guard(problem: MOMPCProblem, omega: np.ndarray, xi_next: np.ndarray, bound: float) -> str | None:
+    """Why the step (ω applied, ξ reached) ends the run, or None."""
+    ocp = problem.ocp
+    excess = np.maximum(omega - ocp.ubu, ocp.lbu - omega) / np.maximum(1.0, np.abs(np.where(
+        omega > ocp.ubu, ocp.ubu, ocp.lbu)))
+    if not np.all(np.isfinite(omega)) or np.max(excess) > BOUND_RTOL:
+        return f"bound_violation: applied input {np.array2string(omega, precision=4)} outside its bounds"
+    if not np.all(np.isfinite(xi_next)):
+        return "non_finite: the plant's state is not finite"
+    error = problem.path_error(xi_next)
+    if not error <= bound:
+        return f"diverged: path error {error:.3g} m > {bound:.3g} m"
+    return None
+
 
 def run_closed_loop(
     problem: MOMPCProblem,
@@ -81,19 +117,31 @@ def run_closed_loop(
     plant: Plant | None = None,
     steps: int | None = None,
     progress: Callable[[int, int, dict], None] | None = None,
+    measure: Callable[[np.ndarray], np.ndarray] | None = None,
+    max_path_error: float | None = None,
 ) -> ClosedLoopLog:
-    """Simulate ``steps`` sampling periods (the scenario's duration by default)."""
+    """Simulate ``steps`` sampling periods (the scenario's duration by default).
+
+    ``plant`` may differ from the controller's model (another vehicle, a current);
+    ``measure`` maps the plant's state to what the controller is given (e.g. seeded
+    noise). Every step is guarded: an applied input outside its bounds, a non-finite
+    state, or a path error above ``max_path_error`` (default :func:`divergence_bound`)
+    ends the run; the step's row then carries that status and ``log.status`` its kind.
+    """
     sc = problem.scenario
     plant = plant or Plant(sc)
     steps = sc.steps if steps is None else steps
+    bound = divergence_bound(problem) if max_path_error is None else max_path_error
     controller = MOMPCController(problem, solver)
     xi = problem.initial_xi()
     vs_prev = 0.0
     s_clock = xi[6]
     rows: list[dict] = []
+    status = "completed"
     for k in range(steps):
-        s_r0 = xi[6] if sc.conventions.speed_reference == "restart" else s_clock
-        d = controller.decide(xi, vs_prev, s_r0)
+        seen = xi if measure is None else np.asarray(measure(xi), dtype=float)
+        s_r0 = seen[6] if sc.conventions.speed_reference == "restart" else s_clock
+        d = controller.decide(seen, vs_prev, s_r0)
         row = _state_row(k * sc.dt, xi)
         J = d.result.J if d.success else (np.nan, np.nan)  # the objectives of the applied plan
         row.update(
@@ -104,15 +152,20 @@ def run_closed_loop(
         row.update({f"stat_{key}": float(v) for key, v in d.result.stats.items()})
         row.update({f"ctrl_{key}": float(v) for key, v in d.controller.items()})
         rows.append(row)
+        xi_next = plant.step(xi, d.omega)
+        broken = _guard(problem, d.omega, xi_next, bound)
+        if broken is not None:
+            row.update(status=f"{broken} (after: {d.status})", success=False)
+            status = broken.split(":")[0]
         if progress is not None:
             progress(k + 1, steps, row)
-        xi = plant.step(xi, d.omega)
+        xi = xi_next
         vs_prev = float(d.omega[3])
         s_clock = problem.advance_clock(s_clock)
-        if not np.all(np.isfinite(xi)):
-            break  # the plant diverged: nothing further can be simulated
+        if broken is not None:
+            break
     rows.append(_state_row(len(rows) * sc.dt, xi))
-    return ClosedLoopLog(problem, solver.name, rows)
+    return ClosedLoopLog(problem, solver.name, rows, status)
 
 
 def _state_row(t: float, xi: np.ndarray) -> dict:
@@ -131,14 +184,28 @@ def stderr_progress(label: str, every: int = 20) -> Callable[[int, int, dict], N
     return report
 
 
+RUN_FILES = ("trajectory.csv", "summary.json", "path.csv", "run.json")
+MANIFEST = "manifest.json"
+
+
+def run_key(meta: dict, record: dict | None) -> str:
+    """A hash of what defines a run: its settings and the configuration's record."""
+    return hashlib.sha256(dumps({"meta": meta, "record": record}, sort_keys=True).encode()).hexdigest()[:20]
+
+
 def write_run(log: ClosedLoopLog, out_dir: str | FsPath, record: dict | None = None, label: str | None = None) -> dict:
-    """Write trajectory.csv, summary.json, path.csv and run.json (formats in docs/formats.md).
+    """Write trajectory.csv, summary.json, path.csv, run.json, then manifest.json (docs/formats.md).
 
     ``record`` is the backend record of the configuration that ran (Configuration.record):
-    run.json carries it as ``backend_record``, and its label names the run.
+    run.json carries it as ``backend_record``, and its label names the run. A previous
+    run's files in the directory are removed first, and the manifest (the run key and the
+    files' hashes) is written last: a directory without a complete manifest holds no
+    finished run.
     """
     out = FsPath(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    for name in (MANIFEST, *RUN_FILES):
+        (out / name).unlink(missing_ok=True)
     # The backend's own per-step numbers (stat_) and the controller's (ctrl_) follow the fixed columns.
     extra = sorted({k for row in log.rows for k in row if k.startswith(("stat_", "ctrl_"))})
     write_csv(out / "trajectory.csv", TRAJECTORY_COLUMNS + tuple(extra), log.rows)
@@ -149,5 +216,8 @@ def write_run(log: ClosedLoopLog, out_dir: str | FsPath, record: dict | None = N
     write_csv(out / "path.csv", ("s", "x", "y"),
               ({"s": sv, **dict(zip("xy", map(float, log.problem.path_point(sv))))} for sv in s_grid))
     label = label or (record or {}).get("label") or log.problem.scenario.name
-    write_json(out / "run.json", {"label": label, **log.meta(), "backend_record": record})
+    meta = log.meta()
+    write_json(out / "run.json", {"label": label, **meta, "backend_record": record})
+    files = {name: hashlib.sha256((out / name).read_bytes()).hexdigest() for name in RUN_FILES}
+    write_json(out / MANIFEST, {"run_key": run_key(meta, record), "files": files, "complete": True})
     return summary

@@ -20,6 +20,8 @@ import pandas as pd
 CONVERGED_M = 0.05  # path error below which the vehicle counts as on the path [m]
 SURGE_TOL_MPS = 0.05  # |u − u_r| below which the surge counts as settled [m/s]
 BOUND_TOL = 1e-9  # input-bound violation (relative to max(1, |bound|)) still counted as within bounds
+# How a closed loop ended: "completed", or the guard that ended it (the status word of its last step).
+RUN_STATUSES = ("completed", "non_finite", "bound_violation", "diverged")
 MONOTONE_RTOL = 1e-6  # J_{k+1} > J_k + rtol · max(1, |J_k|) counts as an increase
 
 
@@ -158,8 +160,10 @@ def metrics_from_table(df: pd.DataFrame, run_meta: dict, path_point: Callable[[f
     def first(v: np.ndarray) -> float | None:
         return _finite(v[0]) if v.size else None
 
+    ending = str(df["status"].iloc[-2]).split(":")[0] if len(df) > 1 and "status" in df else ""
     return {
         # The summary.json fields of docs/formats.md (unchanged).
+        "run_status": ending if ending in RUN_STATUSES else "completed",
         "steps": int(len(df) - 1),
         "failed_steps": int(np.sum(~success)),
         "final_path_error": float(err[-1]),

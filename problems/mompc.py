@@ -18,7 +18,7 @@ import casadi as ca
 import numpy as np
 
 from problems.integrators import INTEGRATORS
-from problems.manifold import feedforward_forces, path_reference, speed_rate
+from problems.manifold import input_feedforward, path_reference, speed_rate
 from problems.ocp import OCP, Objective
 from problems.presets import INPUT_NAMES, STATE_NAMES
 from problems.problem import NREF, NU, MOMPCProblem, augmented_ode, problem_parts, second_order, state_error, state_size
@@ -56,7 +56,7 @@ def build_plain_problem(scenario: Scenario) -> MOMPCProblem:
     def input_error(s: ca.SX, sdot: ca.SX, s_accel: ca.SX, path_input: ca.SX) -> ca.SX:
         if conv.input_reference == "none":
             return u
-        tau_ref = feedforward_forces(scenario.vehicle, path, s, sdot, s_accel)
+        tau_ref = input_feedforward(conv.feedforward, scenario.vehicle, path, s, sdot, s_accel)
         return u - ca.vertcat(tau_ref, path_input)
 
     s = xi[6]

@@ -135,11 +135,15 @@ class Waypoints(Path):
     evaluation adds O(1) nodes for any number of points.
 
     The row is piecewise constant in s, so the derivatives of p(s) are those of
-    the cubic in d alone. To give the row exactly zero derivative, so that AD never
-    differentiates through the call node (at any order, forward or reverse), each
-    entry v travels as two integer-valued doubles, v = m 2^e, and is rebuilt as
-    floor(m) 2^floor(e): floor is the identity on integers and its derivative is
-    structurally zero. The rebuilt values are bit for bit those of the table.
+    the cubic in d alone. AD must therefore see the row as a constant: each entry
+    v travels as two integer-valued doubles, v = m 2^e, and is rebuilt as
+    floor(m) 2^floor(e), which is v bit for bit (floor is the identity on integers)
+    with a structurally zero derivative. So no derivative of ``segment`` is ever
+    formed, at any order, forward or reverse: the graphs of the derivatives of p
+    and of an NLP's Hessian hold just the one call node of p. (Differentiating the
+    call itself would add a call node per derivative order, and CasADi 3.8 gives
+    NaN in forward mode for a call whose derivative is structurally zero.) The
+    values equal those of an n-deep if_else chain over the segments, bit for bit.
     """
 
     kind: ClassVar[str] = "waypoints"

@@ -59,6 +59,8 @@ class Conventions:
     speed_reference  "restart" | "clock"             s_r,0 = s(t) at every step, or s_r on its own clock
     vs_min, vs_max   bounds on the path speed        (16); forward motion needs vs_min ≥ 0
     path_dynamics    "first-order" | "second-order"  ṡ = v_s (10), or s̈ = v_s (39) with ṡ a state
+    feedforward      "full" | "code"                 ω_ref of input_reference = "feedforward": every term
+                                                     of (37), or the code's reduced form (problems/manifold.py)
     """
 
     integrator: str
@@ -68,11 +70,12 @@ class Conventions:
     vs_min: float
     vs_max: float
     path_dynamics: str = "first-order"
+    feedforward: str = "full"
 
 
 CONVENTION_PRESETS: dict[str, Conventions] = {
     "paper": Conventions("rk4", "none", "0..N-1", "restart", 0.0, 2.0),
-    "authors": Conventions("euler", "feedforward", "1..N", "restart", -100.0, 100.0),
+    "authors": Conventions("euler", "feedforward", "1..N", "restart", -100.0, 100.0, feedforward="code"),
 }
 
 SWITCH_CHOICES: dict[str, tuple[str, ...]] = {
@@ -81,6 +84,7 @@ SWITCH_CHOICES: dict[str, tuple[str, ...]] = {
     "stage_range": ("0..N-1", "1..N"),
     "speed_reference": ("restart", "clock"),
     "path_dynamics": ("first-order", "second-order"),
+    "feedforward": ("full", "code"),
 }
 
 FORCE_MAX = (500.0, 500.0, 500.0)  # Section VI: F_u,max = F_v,max = 500 N, F_r,max = 500 N·m

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any, Callable, Mapping
 
 from problems.errors import ScenarioError
+from problems.validate import number
 
 Check = Callable[[str, Any], Any]
 
@@ -21,9 +22,19 @@ def option(default: Any, check: Check, doc: str) -> Any:
     return field(default=default, metadata={"check": check, "doc": doc})
 
 
+def _time_limit(key: str, value: Any) -> float:
+    return number(key, value, nonneg=True)
+
+
 @dataclass(frozen=True)
 class Options:
-    """Base of every backend's options; subclasses add fields made with :func:`option`."""
+    """Base of every backend's options; subclasses add fields made with :func:`option`.
+
+    ``time_limit`` is common to all: a solve that runs past it returns status ``timeout``
+    (success False) and the closed loop goes on with the shifted plan; 0 means none.
+    """
+
+    time_limit: float = field(default=0.0, metadata={"check": _time_limit, "doc": "seconds per solve, 0: none"})
 
     def __post_init__(self) -> None:
         for f in fields(self):

@@ -80,6 +80,12 @@ class Backend:
     stats: Mapping[str, Stat] = field(default_factory=dict)
     variants: tuple[Variant, ...] = ()
     reference_options: Mapping[str, Any] | None = None  # set on the reference backend only
+    # Closed-loop steps a comparison runs by default for a backend too slow for the whole run (None: all);
+    # the report says so.
+    compare_steps: int | None = None
+    # Names of native libraries it loads that clash with another backend's in one process (e.g. two builds
+    # of libhpipm); the comparison runs such backends in worker processes of their own.
+    process_conflicts: tuple[str, ...] = ()
 
     def availability(self) -> str | None:
         """None where the backend can run here, else why it cannot."""

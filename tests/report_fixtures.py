@@ -31,7 +31,11 @@ def backend_record(solver: str) -> dict:
 
 
 def write_run(root: Path, scenario: str, solver: str, old_format: bool = False) -> Path:
-    d = root / "runs" / scenario / solver
+    return write_run_dir(root / "runs" / scenario / solver, scenario, solver, old_format)
+
+
+def write_run_dir(d: Path, scenario: str, solver: str, old_format: bool = False, **meta_changes) -> Path:
+    """One closed-loop run directory of ``solver`` (a key of TIMES); ``meta_changes`` go into run.json."""
     d.mkdir(parents=True)
     rows = []
     for k in range(6):
@@ -55,7 +59,8 @@ def write_run(root: Path, scenario: str, solver: str, old_format: bool = False) 
     }
     if not old_format:
         meta.update(backend_record=backend_record(solver), vehicle=VEHICLE)
-    (d / "run.json").write_text(json.dumps(meta))
+    meta.update(meta_changes)
+    (d / "run.json").write_text(json.dumps({k: v for k, v in meta.items() if v is not None}))
     (d / "summary.json").write_text(json.dumps({
         "steps": 5, "failed_steps": SUCCESS[solver].count(False), "final_path_error": 0.01,
         "rms_path_error_second_half": 0.02 if solver == "ipopt" else 0.03, "mean_surge_last_5s": 0.4,
@@ -98,4 +103,37 @@ def write_results(root: Path, old_format: bool = False) -> Path:
         {"group": "warm solve: synt-ws", "name": "test_warm[fastqp]", "params": {"config": "fastqp"},
          "stats": {"median": 0.0006, "min": 0.0005, "iqr": 0.0001, "rounds": 40}, "extra_info": extra("fastqp", 2)},
     ]}))
+    return root
+
+
+EXPERIMENTS = [  # run, purpose, formulation, conventions, input_reference, epsilon, surge, J1* increases
+    ("ws-paper-beta1", "WS as printed", "ws", "paper", "none", "", 0.7968, None),
+    ("lo-paper", "LO as printed (default ε)", "lo", "paper", "none", "0.01 J1*", 0.0223, 0),
+    ("lo-paper-epsrel1", "LO with a larger relative ε", "lo", "paper", "none", "1 J1*", 0.0566, 0),
+    ("lo-paper-eps100", "LO with an absolute ε", "lo", "paper", "none", "100", 0.7403, 82),
+    ("lo-authors", "LO as printed (default ε)", "lo", "authors", "feedforward", "0.01 J1*", 0.2765, 73),
+    ("lo-authors-eps100", "LO with an absolute ε", "lo", "authors", "feedforward", "100", 1.0026, 90),
+    ("ws-paper-beta1-feedforward", "paper preset, input penalty on ω − ω_ref", "ws", "paper", "feedforward", "",
+     1.0084, None),
+]
+
+
+def write_reproduction(root: Path, vehicle: dict | None = VEHICLE, u_ref: float = 1.0,
+                       solver_column: bool = True) -> Path:
+    """What ``mompc reproduce`` writes, small: runs/<label>/, claims.csv, experiments.csv (no pareto.csv)."""
+    labels = [f"ws-{c}-beta{b}" for c in ("paper", "authors") for b in ("0.1", "1", "10")]
+    labels += ["lo-paper", "lo-authors", "ws-paper-beta1-feedforward"]
+    for label in labels:
+        write_run_dir(root / "runs" / label, "paper-" + label[:2], "ipopt", label=label, u_ref=u_ref,
+                      formulation=label[:2], vehicle=vehicle, backend=None, backend_record=None)
+    claims = [{"solver": s, "claim": "WS (β = 1): surge settles at u_r", "conventions": c,
+               "measured": "mean surge over the last 5 s = 0.797 m/s", "criterion": "|ū − u_r| ≤ 0.05 m/s",
+               "holds": c == "authors"} for s in ("ipopt", "fastqp") for c in ("paper", "authors")]
+    df = pd.DataFrame(claims)
+    (df if solver_column else df[df.solver == "ipopt"].drop(columns="solver")).to_csv(root / "claims.csv", index=False)
+    cols = ["run", "purpose", "formulation", "conventions", "input_reference", "epsilon", "mean_surge_last_5s",
+            "J1_star_increases"]
+    exp = pd.DataFrame(EXPERIMENTS, columns=cols).assign(convergence_time_s=0.7, failed_steps=0)
+    exp["J1_star_increases"] = exp["J1_star_increases"].astype("Int64")
+    exp.to_csv(root / "experiments.csv", index=False)
     return root

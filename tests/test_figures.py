@@ -153,3 +153,66 @@ def test_no_project_imports() -> None:
     )
     root = Path(__file__).resolve().parents[1]
     subprocess.run([sys.executable, "-c", code], cwd=root, check=True)
+
+
+def _captured(monkeypatch: pytest.MonkeyPatch) -> list:
+    """Figures handed to reports.figures._save, kept open for inspection (closed by the caller)."""
+    import reports.figures as figures
+
+    figs: list = []
+    monkeypatch.setattr(figures, "_save", lambda fig, out: figs.append(fig))
+    return figs
+
+
+def _crosses(ax) -> int:
+    return sum(len(l.get_xdata()) for l in ax.get_lines() if l.get_marker() == "x" and l.get_color() == "red")
+
+
+def _bounds(ax) -> list[float]:
+    return sorted(l.get_ydata()[0] for l in ax.get_lines() if l.get_linestyle() == "--" and l.get_color() == "k")
+
+
+@pytest.mark.parametrize("many", [False, True])
+def test_one_inputs_figure_for_one_run_or_many(runs: list[Run], tmp_path: Path, monkeypatch, many: bool) -> None:
+    figs = _captured(monkeypatch)
+    plot_inputs(runs if many else runs[0], tmp_path / "i.png", "inputs")
+    (fig,) = figs
+    try:
+        axes = fig.axes
+        assert len(axes) == 4
+        for ax in axes:  # one failed step per run, on every panel
+            assert _crosses(ax) == (2 if many else 1)
+        assert _bounds(axes[0]) == [-50.0, 50.0] and _bounds(axes[2]) == [-5.0, 5.0]
+        assert _bounds(axes[3]) == [0.0, 2.0]  # the ws run's ±100 are off scale, stated, not drawn
+        if many:
+            assert "100" in axes[3].get_title(loc="right")
+        labels = axes[0].get_legend().get_texts()
+        assert [t.get_text() for t in labels][-1] == "failed step"
+        if many:
+            assert {r.label for r in runs} <= {t.get_text() for t in labels}
+    finally:
+        plt.close("all")
+
+
+@pytest.mark.parametrize("many", [False, True])
+def test_one_values_figure_for_one_run_or_many(runs: list[Run], tmp_path: Path, monkeypatch, many: bool) -> None:
+    figs = _captured(monkeypatch)
+    plot_value_functions(runs if many else runs[0], tmp_path / "v.png", "values")
+    (fig,) = figs
+    try:
+        top, bottom = fig.axes
+        assert top.get_yscale() == bottom.get_yscale() == "log"
+        assert _crosses(top) == _crosses(bottom) == (2 if many else 1)
+        assert "J_1^*" in top.get_ylabel()  # the LO run has J1*
+        drawn = [l for l in top.get_lines() if l.get_marker() != "x"]
+        assert len(drawn) == (2 if many else 1)
+    finally:
+        plt.close("all")
+
+
+def test_overlay_pngs(runs: list[Run], tmp_path: Path) -> None:
+    plot_inputs(runs, tmp_path / "inputs.png", "Inputs, overlaid")
+    plot_value_functions(runs, tmp_path / "values.png", "Values, overlaid")
+    assert_png(tmp_path / "inputs.png")
+    assert_png(tmp_path / "values.png")
+    assert plt.get_fignums() == []
