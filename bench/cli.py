@@ -193,6 +193,29 @@ def _report(paths: Sequence[str | Path], out_value: str) -> int:
     return 0
 
 
+def cmd_backends(args: argparse.Namespace) -> int:
+    """The backend records: what each one is, whether it runs here, and its configurations."""
+    from solvers import backends, configurations_of
+
+    rows = []
+    for b in backends().values():
+        configs = configurations_of(b)
+        rows.append({**configs[0].record(), "available": b.availability() or "yes", "default": b.default,
+                     "not_default": b.not_default, "configurations": [c.label for c in configs],
+                     "reference": b.reference_options is not None})
+    if args.json:
+        print(dumps(rows, indent=2))
+        return 0
+    for r in rows:
+        flags = ", ".join(f for f, on in (("reference", r["reference"]), ("default", r["default"])) if on)
+        print(f"{r['name']:<20} {r['method']}")
+        print(f"{'':<20} available: {r['available']}; agreement {r['agreement_tol']:g}; {flags or 'not default'}"
+              + (f" ({r['not_default']})" if r["not_default"] else "")
+              + (f"; approximate: {r['approximate']}" if r["approximate"] else "")
+              + (f"; configurations: {', '.join(r['configurations'])}" if len(r["configurations"]) > 1 else ""))
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     return _report(args.results, args.out)
 
@@ -231,6 +254,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, help="closed-loop steps per run (default: the scenario's duration)")
     p.add_argument("--no-scaling", action="store_true", help="skip the horizon-scaling study")
     p.set_defaults(fn=cmd_compare)
+    p = sub.add_parser("backends", help="the backend records: method, availability, tolerance, configurations")
+    p.add_argument("--json", action="store_true", help="one JSON list of the records")
+    p.set_defaults(fn=cmd_backends)
     p = sub.add_parser("report", help="the comparison report from result files")
     p.add_argument("results", nargs="+", help="result files or directories (searched recursively)")
     p.add_argument("--out", required=True, help="output directory")

@@ -125,12 +125,14 @@ def run_closed_loop(
     ``plant`` may differ from the controller's model (another vehicle, a current);
     ``measure`` maps the plant's state to what the controller is given (e.g. seeded
     noise). Every step is guarded: an applied input outside its bounds, a non-finite
-    state, or a path error above ``max_path_error`` (default :func:`divergence_bound`)
+    state, or a path error above ``max_path_error`` (default: the scenario's, else :func:`divergence_bound`)
     ends the run; the step's row then carries that status and ``log.status`` its kind.
     """
     sc = problem.scenario
     plant = plant or Plant(sc)
     steps = sc.steps if steps is None else steps
+    if max_path_error is None:
+        max_path_error = sc.max_path_error
     bound = divergence_bound(problem) if max_path_error is None else max_path_error
     controller = MOMPCController(problem, solver)
     xi = problem.initial_xi()

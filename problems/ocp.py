@@ -4,6 +4,7 @@
     subject to z_0 = x̂,  z_{k+1} = F(z_k, u_k)            k = 0 … N−1
                lbu ≤ u_k ≤ ubu,  lbx ≤ z_k ≤ ubx          (state bounds for k = 1 … N−1)
                lbx_N ≤ z_N ≤ ubx_N                       (terminal set; lbx, ubx unless given)
+               g_N(z_N, p_N) ≤ 0                          (optional terminal inequality, e.g. an ellipsoid)
                J_j(Z, U) ≤ δ_j                            for the constrained objectives j
 
 with weighted least-squares objectives
@@ -14,6 +15,15 @@ with weighted least-squares objectives
 Every function couples one stage only, so the Lagrangian Hessian is block-banded and
 structure-exploiting solvers (Riccati, HPIPM, FATROP) can use it as it is. Nothing
 here knows what the states mean; the problem side fills it in.
+
+The terminal inequality ``terminal_inequality`` (None unless the problem needs one) is a
+function (z_N, p_N) -> g of ``n_terminal_inequality`` entries, imposed as g ≤ 0 at the
+last node only: a terminal set that is not a box, e.g. the LQR sublevel set
+{ξ̃ᵀPξ̃ ≤ c} of ``terminal = "lqr"`` (problems/terminal.py), written g = ξ̃ᵀ(P/c)ξ̃ − 1.
+A backend that cannot impose it must not ignore it: its solve returns success=False
+with the status "unsupported: terminal inequality". IPOPT adds it as constraint rows
+(upper bound 0); bench/kkt.py checks it (feasibility, multipliers ≥ 0 by NNLS,
+complementarity).
 """
 
 from __future__ import annotations
@@ -52,6 +62,12 @@ class OCP:
     input_names: tuple[str, ...]
     lbx_N: np.ndarray | None = None  # terminal-state bounds, e.g. a terminal constraint z_N = 0
     ubx_N: np.ndarray | None = None
+    terminal_inequality: ca.Function | None = None  # (z_N, p_N) -> g, imposed as g ≤ 0 (module docstring)
+
+    @property
+    def n_terminal_inequality(self) -> int:
+        """Entries of g_N (0 without a terminal inequality)."""
+        return 0 if self.terminal_inequality is None else self.terminal_inequality.size1_out(0)
 
     @property
     def terminal_bounds(self) -> tuple[np.ndarray, np.ndarray]:

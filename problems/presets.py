@@ -93,8 +93,9 @@ SDDOT_MAX = 2.0
 
 # Section V (the convergent formulations): keys of docs/section5.md.
 COORDINATES = ("plant", "error")  # the OCP state: ξ itself, or the error coordinates (33)-(34)
-# Π̃ = {ξ̃ = 0}, {ξ̃ = 0, ṡ = 0} (on the manifold at rest), a box around 0, or no terminal constraint
-TERMINAL_SETS = ("origin", "rest", "box", "none")
+# Π̃ = {ξ̃ = 0}, {ξ̃ = 0, ṡ = 0} (on the manifold at rest), a box around 0, the LQR ellipsoid
+# {ξ̃ᵀPξ̃ ≤ c} with the terminal cost P (problems/terminal.py), or no terminal constraint
+TERMINAL_SETS = ("origin", "rest", "box", "lqr", "none")
 ALPHA_RULES = ("logistic", "subproblem")  # WS weight: (15) alone, or the α-subproblem (28) around it
 EPSILON_RULES = ("fixed", "theorem3")  # LO ε: (20) as given, or Theorem 3's rule
 # Q_ε = q_eps · Q1 on the error state (Theorem 3 needs Q1 > Q_ε > 0); a choice, overridable.

@@ -35,11 +35,18 @@ from problems.vehicle import Vehicle, make_vehicle
 # Default ε of the LO relaxation (20), relative to J1*: δ = J1* (1 + epsilon_rel).
 DEFAULT_EPSILON_REL = 0.01
 
-MAX_HORIZON = 1_000
+# N = 200 solves cold in ~4 s and ~210 MB with IPOPT on a 2-core machine; N = 400 took 17 s and ended at
+# IPOPT's iteration limit (measured on paper-ws): horizons beyond 200 are refused.
+MAX_HORIZON = 200
+# The Falcon's speeds under full thrust (500 N, 500 N·m) are 1.4 m/s surge, 1.0 m/s sway, 2.5 rad/s yaw:
+# initial velocities beyond a few times these are outside the model's physical range.
+MAX_INITIAL_SPEED = 5.0  # |u|, |v| [m/s]
+MAX_INITIAL_YAW_RATE = 5.0  # |r| [rad/s]
 MAX_STEPS = 1_000_000  # closed-loop steps, round(duration / dt)
 SECTIONS = ("vehicle", "path", "mpc", "bounds", "initial", "sim", "solver")
 # Section V keys (docs/section5.md); all but the first only with coordinates = "error".
-SECTION5_KEYS = ("coordinates", "terminal", "terminal_box", "alpha_rule", "epsilon_rule", "q_eps")
+SECTION5_KEYS = ("coordinates", "terminal", "terminal_box", "alpha_rule", "epsilon_rule", "q_eps", "Q_eps",
+                 "epsilon_max", "epsilon_offset")
 MPC_KEYS = (
     "horizon", "dt", "formulation", "conventions", *SWITCH_CHOICES, "weights",
     "Q1", "Q2", "P1", "P2", "R1", "R2", "beta", "K", "alpha", "epsilon", "epsilon_rel", "u_ref",
@@ -65,6 +72,7 @@ class Scenario:
     initial_s: float
     duration: float
     initial_sdot: float = 0.0  # ṡ(0) under the path dynamics (39)
+    max_path_error: float | None = None  # a closed loop ends as diverged beyond it (default: 10 × initial distance + 5 m)
     sddot_max: float = SDDOT_MAX  # |s̈| bound under (39)
     beta: float = 1.0
     K: tuple[float, float, float] = (1.0, 1.0, 1.0)
@@ -81,6 +89,9 @@ class Scenario:
     alpha_rule: str = "logistic"  # WS: (15), or the α-subproblem (28)
     epsilon_rule: str = "fixed"  # LO: ε of (20), or Theorem 3's rule
     q_eps: float = Q_EPS  # Q_ε = q_eps · Q1 (Theorem 3)
+    Q_eps: tuple[float, ...] | None = None  # an absolute diag(Q_ε) on (x̃, ỹ, ψ̃, ũ, ṽ, r̃), replacing q_eps · Q1
+    epsilon_max: float | None = None  # Theorem 3's ε clamped from above at this (the authors' code: 15)
+    epsilon_offset: float = 0.0  # a constant added to Theorem 3's ε after the clamp (the authors' code: 5)
 
     @property
     def steps(self) -> int:
@@ -167,6 +178,11 @@ def parse_scenario(data: dict, name: str = "scenario") -> Scenario:
     if "state" not in initial:
         raise ScenarioError("initial.state", "required (6 numbers: x, y, psi, u, v, r)")
     state = vector("initial.state", initial["state"], 6)
+    for name, value, limit, unit in (("u", state[3], MAX_INITIAL_SPEED, "m/s"), ("v", state[4], MAX_INITIAL_SPEED, "m/s"),
+                                     ("r", state[5], MAX_INITIAL_YAW_RATE, "rad/s")):
+        if abs(value) > limit:
+            raise ScenarioError("initial.state", f"{name} = {value:g} {unit} is outside the model's range "
+                                                 f"(|{name}| <= {limit:g} {unit})")
     initial_s = number("initial.s", initial.get("s", 0.0))
     initial_sdot = number("initial.sdot", initial.get("sdot", 0.0))
     if "sdot" in initial and conventions.path_dynamics != "second-order":
@@ -176,11 +192,9 @@ def parse_scenario(data: dict, name: str = "scenario") -> Scenario:
     if not vs_min <= initial_sdot <= vs_max and conventions.path_dynamics == "second-order":
         raise ScenarioError("initial.sdot", f"{initial_sdot:g} lies outside [bounds.vs_min, bounds.vs_max]")
 
-    if section5.get("coordinates") == "error" and conventions.stage_range != "0..N-1":
-        raise ScenarioError("mpc.stage_range", 'must be "0..N-1" with mpc.coordinates = "error" (the sums of (25))')
-
-    sim = _table(data, "sim", ("duration",))
+    sim = _table(data, "sim", ("duration", "max_path_error"))
     duration = number("sim.duration", sim.get("duration", 20.0), positive=True)
+    max_path_error = number("sim.max_path_error", sim["max_path_error"], positive=True) if "max_path_error" in sim else None
     if not duration / dt <= MAX_STEPS:
         raise ScenarioError("sim.duration", f"gives {duration / dt:.3g} steps of mpc.dt; at most {MAX_STEPS}")
     solver_options = dict(_table(data, "solver", None))
@@ -189,7 +203,7 @@ def parse_scenario(data: dict, name: str = "scenario") -> Scenario:
         vehicle=vehicle, path=path, horizon=horizon, dt=dt, formulation=formulation,
         conventions_name=conventions_name, conventions=conventions,
         weights_name=weights_name, weights=weights, force_max=force_max,
-        initial_state=state, initial_s=initial_s, duration=duration,
+        initial_state=state, initial_s=initial_s, duration=duration, max_path_error=max_path_error,
         initial_sdot=initial_sdot, sddot_max=sddot_max,
         beta=number("mpc.beta", mpc.get("beta", 1.0), positive=True),
         K=vector("mpc.K", mpc.get("K", [1.0, 1.0, 1.0]), 3, nonneg=True),
@@ -207,7 +221,8 @@ def _section5(mpc: dict, formulation: str) -> dict[str, Any]:
             if key in mpc:
                 raise ScenarioError(f"mpc.{key}", 'only for mpc.coordinates = "error"')
         return {}
-    for key, only in (("alpha_rule", "ws"), ("epsilon_rule", "lo"), ("q_eps", "lo")):
+    for key, only in (("alpha_rule", "ws"), ("epsilon_rule", "lo"), ("q_eps", "lo"), ("Q_eps", "lo"),
+                      ("epsilon_max", "lo"), ("epsilon_offset", "lo")):
         if key in mpc and formulation != only:
             raise ScenarioError(f"mpc.{key}", f"only for mpc.formulation = {only!r}")
     terminal = choice("mpc.terminal", mpc.get("terminal", "origin"), TERMINAL_SETS)
@@ -227,6 +242,19 @@ def _section5(mpc: dict, formulation: str) -> dict[str, Any]:
         if not 0.0 < q_eps < 1.0:
             raise ScenarioError("mpc.q_eps", f"must lie in (0, 1) (Q1 > Q_eps > 0), got {q_eps:g}")
         out["q_eps"] = q_eps
+        if "Q_eps" in mpc:
+            if "q_eps" in mpc:
+                raise ScenarioError("mpc.Q_eps", "give q_eps (relative to Q1) or Q_eps (absolute), not both")
+            # Absolute, as in the authors' code (0.1·I): Theorem 3's Q1 > Q_ε may then fail, which is allowed.
+            out["Q_eps"] = vector("mpc.Q_eps", mpc["Q_eps"], 6, nonneg=True)
+        if "epsilon_max" in mpc:
+            out["epsilon_max"] = number("mpc.epsilon_max", mpc["epsilon_max"], nonneg=True)
+        if "epsilon_offset" in mpc:
+            out["epsilon_offset"] = number("mpc.epsilon_offset", mpc["epsilon_offset"], nonneg=True)
+        if out["epsilon_rule"] != "theorem3":
+            for key in ("Q_eps", "epsilon_max", "epsilon_offset"):
+                if key in mpc:
+                    raise ScenarioError(f"mpc.{key}", 'only for mpc.epsilon_rule = "theorem3"')
     return out
 
 

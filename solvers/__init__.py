@@ -13,7 +13,7 @@ import numpy as np
 from problems.ocp import OCP, Guess, Scalarization
 from solvers.registry import (  # noqa: F401 - the package's interface
     Backend, Capabilities, Configuration, Solver, Stat, Variant, available_labels, backend, backends, configuration,
-    configurations, labels, make_solver, reference, reference_backend, register, tight_options,
+    configurations, configurations_of, labels, make_solver, reference, reference_backend, register, tight_options,
 )
 from solvers.result import SolveResult
 

@@ -107,9 +107,9 @@ class _Built:
             z_next = ocp.dynamics(z, u)
             model.set_rhs("z", z_next)
 
-            def stage(i, zz, uu, pp):
+            def stage(i, zz, uu, pp, ww=None):
                 r = ocp.objectives[i].stage_residual(zz, uu, pp)
-                return ca.dot(w[i] * r, r)
+                return ca.dot((w[i] if ww is None else ww) * r, r)
 
             def terminal(i, zz, pp):
                 r = ocp.objectives[i].terminal_residual(zz, pp)
@@ -166,11 +166,16 @@ class _Built:
         for j in bounded:
             acc, qs = 0, [ca.SX(0)]
             for k in range(N):
-                acc = acc + stage(j, Z[:, k], U[:, k], P[:, k])
+                acc = acc + stage(j, Z[:, k], U[:, k], P[:, k], ca.DM(ocp.objectives[j].stage_weight[k]))
                 qs.append(acc)
             qs[-1] = qs[-1] + terminal(j, Z[:, N], P[:, N])
             rows.append(ca.horzcat(*qs))
         self.accumulated = ca.Function("accumulated", [Z, U, P], [ca.vertcat(*rows) if rows else ca.SX(0, N + 1)])
+        # ∇_z V_j(z_N, p_N) (nx × nq): q_j,N carries V_j through h(z_N−1, u_N−1), so do-mpc's multiplier of the
+        # last dynamics row, mapped to the harness's sign, exceeds the ipopt backend's by Σ_j ν_j ∇V_j (mapped both ways).
+        zs, ps = ca.SX.sym("z", nx), ca.SX.sym("p", n_p)
+        grads = [ca.gradient(terminal(j, zs, ps), zs) for j in bounded]
+        self.terminal_gradients = ca.Function("dV", [zs, ps], [ca.horzcat(*grads) if grads else ca.SX(nx, 0)])
         self.build_s = time.perf_counter() - started
 
     def tvp_values(self, P: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -201,6 +206,7 @@ class DoMpcSolver:
         self._ipopt = {
             "expand": True,
             "print_time": False,
+            "record_time": True,  # CasADi's t_wall_total: the solver's own time (stat solver_s)
             "show_eval_warnings": False,
             "ipopt.sb": "yes",
             "ipopt.print_level": 0,
@@ -259,6 +265,8 @@ class DoMpcSolver:
             lam_g = np.zeros((N + 1, nx + nq))
             lam_g[0, :nx] = guess.lam_dyn[0]
             lam_g[1:, :nx] = -np.asarray(guess.lam_dyn[1:])
+            if nq:
+                lam_g[N, :nx] -= np.asarray(b.terminal_gradients(Z0[N], P[N])) @ nu0
             lam_g[0, nx:] = -nu0
             lam_g[1:, nx:] = nu0
             mpc.lam_x_num = ca.DM(lam_x)
@@ -285,6 +293,8 @@ class DoMpcSolver:
         lam_z[0] = 0.0
         lam_u = lx[b.iu].copy()
         nu_ = lx[b.ix[N, nx:]].copy() if nq else np.array([])
+        if nq:
+            lam_dyn[N] -= np.asarray(b.terminal_gradients(Z[N], P[N])) @ nu_
         status = stats.get("return_status", "unknown")
         finite = bool(np.all(np.isfinite(w)))
         out = {"solver_s": float(stats.get("t_wall_total", np.nan))}

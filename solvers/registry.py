@@ -165,9 +165,9 @@ def _discover() -> None:
 
 
 def backends() -> dict[str, Backend]:
-    """Every registered backend by name, in registration order."""
+    """Every registered backend by name: the reference first, then in registration order."""
     _discover()
-    return dict(_REGISTRY)
+    return dict(sorted(_REGISTRY.items(), key=lambda item: item[1].reference_options is None))
 
 
 def backend(name: str) -> Backend:
@@ -191,7 +191,7 @@ def reference() -> Configuration:
     return Configuration(b.name, b, dict(b.reference_options or {}))
 
 
-def _configurations_of(b: Backend) -> list[Configuration]:
+def configurations_of(b: Backend) -> list[Configuration]:
     return [Configuration(b.name, b)] + [
         Configuration(f"{b.name}-{v.suffix}", b, dict(v.options), v.closed_loop_only, v.approximate)
         for v in b.variants]
@@ -199,13 +199,13 @@ def _configurations_of(b: Backend) -> list[Configuration]:
 
 def labels() -> list[str]:
     """Every label accepted as a solver name: the backends and their variants."""
-    return [c.label for b in backends().values() for c in _configurations_of(b)]
+    return [c.label for b in backends().values() for c in configurations_of(b)]
 
 
 def configuration(label: str) -> Configuration:
     """The configuration of a backend name or a variant label (``sqp-piqp-rti``)."""
     for b in backends().values():
-        for c in _configurations_of(b):
+        for c in configurations_of(b):
             if c.label == label:
                 return c
     raise ScenarioError("--solver", f"unknown solver {label!r} (available: {', '.join(labels())})")
@@ -215,12 +215,12 @@ def configurations(names: list[str] | None = None) -> list[Configuration]:
     """The named labels; by default every available default backend with its variants."""
     if names is not None:
         return [configuration(n) for n in names]
-    return [c for b in backends().values() if b.default and b.availability() is None for c in _configurations_of(b)]
+    return [c for b in backends().values() if b.default and b.availability() is None for c in configurations_of(b)]
 
 
 def available_labels() -> list[str]:
     """The labels whose backend can run here."""
-    return [c.label for b in backends().values() if b.availability() is None for c in _configurations_of(b)]
+    return [c.label for b in backends().values() if b.availability() is None for c in configurations_of(b)]
 
 
 def make_solver(label: str, options: Mapping[str, Any] | None = None) -> Solver:

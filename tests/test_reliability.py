@@ -14,8 +14,8 @@ from problems.scenario import load_builtin
 from solvers import make_solver
 
 
-def _scenario_file(tmp_path, body: str):
-    path = tmp_path / "s.toml"
+def _scenario_file(tmp_path, body: str, name: str = "s.toml"):
+    path = tmp_path / name
     path.write_text(body)
     return str(path)
 
@@ -36,13 +36,18 @@ duration = 0.5
     (["simulate", "{s}", "--out", ""], "error: --out: must name a directory"),
     (["solve", "{deep}"], "error: scenario: invalid TOML"),
     (["solve", "{tol}"], "error: solver.tol: must lie in [1e-14, 0.01]"),
+    (["solve", "{fast}"], "error: initial.state: u = 1e+06 m/s is outside the model's range"),
+    (["solve", "{long}"], "error: mpc.horizon: must be an integer in [1, 200]"),
 ])
 def test_one_line_and_exit_2(tmp_path, capsys, argv, expected):
     files = {
         "{s}": _scenario_file(tmp_path, BASE),
         "{deep}": str(tmp_path / "deep.toml"),
         "{tol}": str(tmp_path / "tol.toml"),
+        "{fast}": _scenario_file(tmp_path, BASE.replace("[0.0, 0.5, 0.0, 0.0, 0.0, 0.0]", "[0, 0.5, 0, 1e6, 0, 0]"), "fast.toml"),
     }
+    (tmp_path / "long.toml").write_text(BASE.replace("horizon = 5", "horizon = 1000"))
+    files["{long}"] = str(tmp_path / "long.toml")
     (tmp_path / "deep.toml").write_text("x = " + "[" * 500 + "]" * 500 + "\n")
     (tmp_path / "tol.toml").write_text(BASE + "[solver]\ntol = 1e12\n")
     rc = main([files.get(a, a) for a in argv])
@@ -50,15 +55,14 @@ def test_one_line_and_exit_2(tmp_path, capsys, argv, expected):
     assert rc == 2 and err.startswith(expected) and len(err.strip().splitlines()) == 1, err
 
 
-def test_a_diverging_plant_ends_the_run_with_its_status(tmp_path, capsys):
-    """Initial velocities far beyond the vehicle's range: the run stops with a status, recorded and summarised."""
-    path = _scenario_file(tmp_path, BASE.replace("[0.0, 0.5, 0.0, 0.0, 0.0, 0.0]", "[0.0, 0.5, 0.0, 10.0, 5.0, 3.0]")
-                          .replace("duration = 0.5", "duration = 5.0"))
+def test_a_diverged_run_ends_with_its_status(tmp_path, capsys):
+    """A path error beyond the scenario's bound: the run stops with a status, recorded and summarised."""
+    path = _scenario_file(tmp_path, BASE + "max_path_error = 0.01\n")
     out = tmp_path / "run"
     assert main(["simulate", path, "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
     err = capsys.readouterr().err
-    assert summary["run_status"] in ("diverged", "non_finite"), summary["run_status"]
+    assert summary["run_status"] == "diverged" and summary["steps"] == 1, summary
     assert f"run {summary['run_status']}" in err
     assert main(["simulate", path, "--out", str(out), "--strict"]) == 1
 

@@ -58,3 +58,21 @@ def test_out_dir_refuses_paths_outside(tmp_path):
 def test_distinct_names_get_distinct_slugs(tmp_path):
     out = OutDir(tmp_path)
     assert out.slug("a/b") == "a_b" and out.slug("a?b") == "a_b-2" and out.slug("a/b") == "a_b"
+
+
+def test_names_in_the_page_are_escaped(tmp_path):
+    import json
+
+    from reports.comparison import load_results, write_report
+    from tests.report_fixtures import write_results
+
+    src = write_results(tmp_path / "in")
+    evil = '<script>alert("x")</script>'
+    for run_json in src.rglob("run.json"):
+        meta = json.loads(run_json.read_text())
+        meta["scenario"] = evil
+        run_json.write_text(json.dumps(meta))
+    write_report(load_results([src]), tmp_path / "o")
+    page = (tmp_path / "o" / "index.html").read_text()
+    assert "<script>" not in page and "&lt;script&gt;" in page
+    assert all(p.parent == tmp_path / "o" / "figures" for p in (tmp_path / "o" / "figures").rglob("*"))

@@ -123,6 +123,8 @@ def _intro(doc: Doc, res: Results, title: str) -> None:
 
 def _closed_loops(doc: Doc, runs: list[Run], closed: pd.DataFrame, scenario: str) -> None:
     rows = closed[closed["scenario"] == scenario].drop(columns="scenario")
+    if rows["reference"].isna().all():  # not recorded: the note below says so
+        rows = rows.drop(columns="reference")
     doc.heading(f"Scenario {scenario}: closed loop")
     doc.para(notes.missing_reference(runs), note=True)
     doc.table(rows, _speedup_title(reference_labels(rows)))
@@ -229,7 +231,10 @@ def write_report(res: Results, out: str | Path, title: str = "mompc-bench: solve
     headline = headline_table(closed)
     _intro(doc, res, title)
     doc.heading("Headline")
-    doc.table(headline, _speedup_title(reference_labels(closed)))
+    if headline.empty:
+        doc.para("No closed-loop runs among the inputs.", note=True)
+    else:
+        doc.table(headline, _speedup_title(reference_labels(closed)))
     headline.to_csv(doc.out.path("tables", "headline.csv"), index=False)
     for name, table in (("closed_loop", closed), ("solves", solves)):
         if not table.empty:

@@ -156,6 +156,9 @@ def main(spec_path: str, out_dir: str) -> None:
         import casadi
 
         real_casadi = casadi.__file__
+        # The wheel's Python package lives in <cache>/acados; <cache> itself (with its slim casadi) never
+        # goes on sys.path, and the folder goes last, behind the real casadi's site-packages.
+        sys.path.append(os.path.dirname(os.environ["ACADOS_PYTHON_INTERFACE_PATH"]))
         from acados_template import AcadosOcpSolver
 
         assert casadi.__file__ == real_casadi, "acados_template replaced casadi"
@@ -181,7 +184,7 @@ def main(spec_path: str, out_dir: str) -> None:
     from solvers.acados.shim import SHIM_C
 
     name = spec["name"]
-    (code / "mompc_shim.c").write_text(SHIM_C.replace("MODEL", name))
+    (code / "mompc_shim.c").write_text(SHIM_C.replace("MODEL", name).replace("MACRO", name.upper()))
     objects = sorted(str(p) for p in code.rglob("*.o"))
     inc = os.path.join(os.environ["ACADOS_SOURCE_DIR"], "include")
     lib = os.path.join(os.environ["ACADOS_SOURCE_DIR"], "lib")
