@@ -48,10 +48,13 @@ class Claim:
     measured: str
     criterion: str
     holds: bool
+    # The preset and the switches changed from it (bench/reproduce.py, variant_name); the preset itself if None.
+    variant: str | None = None
 
     def row(self) -> dict:
-        return {"claim": self.claim, "conventions": self.conventions, "measured": self.measured,
-                "criterion": self.criterion, "holds": self.holds}
+        """A claims.csv row (without the solver column): claim, conventions, variant, measured, criterion, holds."""
+        return {"claim": self.claim, "conventions": self.conventions, "variant": self.variant or self.conventions,
+                "measured": self.measured, "criterion": self.criterion, "holds": self.holds}
 
 
 def ws_claims(logs: dict[float, ClosedLoopLog], conventions: str) -> list[Claim]:

@@ -162,7 +162,9 @@ def cmd_theorem1(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from bench.compare import DEFAULT_SCENARIOS, HORIZONS, run_compare
+    """The study of the paper's scenarios (bench/compare.py), its report, and the comparison report."""
+    from bench.compare import DEFAULT_SCENARIOS, HORIZONS, REPEATS, compare
+    from bench.study.command import finish, prepare_out, workers_arg
     from problems.scenario import builtin_names
     from problems.validate import integer
     from solvers import available_labels, configurations
@@ -170,13 +172,30 @@ def cmd_compare(args: argparse.Namespace) -> int:
     solvers = _names("--solvers", args.solvers, available_labels())
     scenarios = _names("--scenarios", args.scenarios, builtin_names())
     steps = None if args.steps is None else integer("--steps", args.steps, 1, 100_000)
-    out = _output_dir(args.out, "index.html")
+    repeats = REPEATS if args.repeats is None else integer("--repeats", args.repeats, 1, 100)
+    workers = 1 if args.workers is None else workers_arg(args.workers)
+    out = prepare_out(args.out)
     configs = configurations(solvers)
     print(f"comparing {len(configs)} configurations ({', '.join(c.label for c in configs)}) "
-          f"on {', '.join(scenarios or DEFAULT_SCENARIOS)}", file=sys.stderr)
-    results = run_compare(out, tuple(scenarios or DEFAULT_SCENARIOS), configs,
-                          () if args.no_scaling else HORIZONS, steps)
-    return _report([results], args.out)
+          f"on {', '.join(scenarios or DEFAULT_SCENARIOS)}, {repeats} repeats", file=sys.stderr)
+    outcome = compare(out, tuple(scenarios or DEFAULT_SCENARIOS), configs, () if args.no_scaling else HORIZONS,
+                      steps, repeats=repeats, workers=workers, dask=args.dask, fresh=args.fresh,
+                      show_progress=not args.no_progress)
+    from reports.comparison import load_results, write_report
+    from reports.study import write_study_report
+
+    try:
+        results = load_results([outcome.results])
+    except ValueError as exc:
+        raise ScenarioError("RESULTS", str(exc)) from None
+    comparison = write_report(results, prepare_out(str(out / "comparison")))
+    summary = write_study_report(out / "study", out, links={
+        "The comparison report: single solves against the reference, horizon scaling, Theorem 1, Pareto front":
+            "comparison/index.html"})
+    print(f"report: {out / 'index.html'} and {out / 'README.md'}; {out / 'comparison' / 'index.html'}",
+          file=sys.stderr)
+    print(dumps({**summary, "comparison": comparison}, indent=2))
+    return finish(outcome.study, args.strict)
 
 
 def _report(paths: Sequence[str | Path], out_value: str) -> int:
@@ -187,7 +206,10 @@ def _report(paths: Sequence[str | Path], out_value: str) -> int:
     except ValueError as exc:
         raise ScenarioError("RESULTS", str(exc)) from None
     out = _output_dir(out_value, "index.html")
-    summary = write_report(results, out)
+    try:
+        summary = write_report(results, out)
+    except ValueError as exc:  # a result file that names an output outside --out, or malformed past loading
+        raise ScenarioError("RESULTS", str(exc)) from None
     print(f"report: {out / 'index.html'} and {out / 'README.md'}", file=sys.stderr)
     print(dumps(summary, indent=2))
     return 0
@@ -218,6 +240,13 @@ def cmd_backends(args: argparse.Namespace) -> int:
 
 def cmd_report(args: argparse.Namespace) -> int:
     return _report(args.results, args.out)
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    """A solver-selection study (bench/study/command.py): a test set or spec, resumable, then its report."""
+    from bench.study.command import cmd_study as study
+
+    return study(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -253,10 +282,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenarios", help="comma-separated built-in scenario names (default: paper-ws,paper-lo)")
     p.add_argument("--steps", type=int, help="closed-loop steps per run (default: the scenario's duration)")
     p.add_argument("--no-scaling", action="store_true", help="skip the horizon-scaling study")
+    from bench.study.command import add_compare_arguments
+
+    add_compare_arguments(p)
     p.set_defaults(fn=cmd_compare)
     p = sub.add_parser("backends", help="the backend records: method, availability, tolerance, configurations")
     p.add_argument("--json", action="store_true", help="one JSON list of the records")
     p.set_defaults(fn=cmd_backends)
+    from bench.study.command import add_parser as add_study_parser
+
+    add_study_parser(sub, cmd_study)
     p = sub.add_parser("report", help="the comparison report from result files")
     p.add_argument("results", nargs="+", help="result files or directories (searched recursively)")
     p.add_argument("--out", required=True, help="output directory")

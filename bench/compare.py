@@ -1,28 +1,50 @@
-"""``mompc compare``: the default comparison, every available backend on the paper's scenarios.
+"""``mompc compare``: the study of the paper's scenarios, every available configuration, then the reports.
 
-Writes, under DIR/results/ (formats in docs/formats.md):
-  runs/<scenario>/<label>/   one closed loop per configuration (trajectory.csv, summary.json, ...)
-  solves.csv                 the solve study (bench/studies.py)
-  scaling.csv                warm closed-loop step time over the horizon N
-  theorem1.jsonl             Theorem 1 cases of every converged configuration (at the reference's tol where it has one)
-                             on the first WS scenario (bench/theorem1.py)
-  pareto.csv                 the Pareto front of the first WS scenario by the reference backend (bench/pareto.py)
-  environment.json           machine, versions, commit, date
-and then the report (reports/comparison.py) into DIR.
+The closed loops are a study (bench/study): the same runner, store, resume and report as
+``mompc study``. Into DIR:
+
+  study/                     the study store: study.sqlite (one row per run), study.json, trajectories/,
+                             scenarios/ (the runs' scenario files)
+  index.html, README.md      the study report (reports/study.py): the same-answer check against the
+                             reference closed loop, speed ranked among the same answers, repeats
+  comparison/                the comparison report (reports/comparison) of DIR/results
+  results/                   what the comparison report reads (formats in docs/formats.md):
+    runs/<scenario>/<label>/   one closed loop per configuration (the repeat with the median time),
+                               written from the store; run directories of configurations not in this
+                               comparison are removed (a reused DIR never mixes two comparisons)
+    solves.csv                 the solve study at states of the reference closed loop (bench/studies.py)
+    scaling.csv                warm closed-loop step time over the horizon N
+    theorem1.jsonl             Theorem 1 cases of every converged configuration on the first WS scenario
+    pareto.csv                 the Pareto front of the first WS scenario by the reference backend
+    environment.json           machine, versions, commit, date
+
+Timing: every configuration's closed loop is repeated (``repeats``, default 3), the repetitions
+interleaved across configurations (repeat-major order), one run at a time by default
+(``workers = 1``); the report gives the median over the repeats with its spread and the first
+(cold) step apart. The reference closed loop (the reference configuration, IPOPT at tol 1e-10)
+runs once per scenario and is the yardstick of "the same answer".
+
+Resume: runs already in the store are not run again; solves.csv, scaling.csv, theorem1.jsonl
+and pareto.csv are recomputed only when the comparison's inputs changed (results/.inputs.json).
 """
 
 from __future__ import annotations
 
+import shutil
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from bench.closed_loop import run_closed_loop, write_run
+from bench.closed_loop import ClosedLoopLog, write_run
 from bench.environment import environment
 from bench.pareto import pareto_study, write_pareto_csv
 from bench.serialize import dumps, write_csv, write_json, write_text
 from bench.studies import SCALING_COLUMNS, SOLVE_COLUMNS, scaling_study, solve_study
+from bench.study import store
+from bench.study.runner import StudyOutcome, run_study
+from bench.study.spec import DEFAULT_TIME_LIMIT_S, RunSpec, ScenarioPoint, StudySpec, base_table, digest, make_run
 from bench.theorem1 import cross_backend
 from problems.build import build_problem
 from problems.scenario import load_builtin
@@ -32,50 +54,167 @@ DEFAULT_SCENARIOS = ("paper-ws", "paper-lo")
 SAMPLE_EVERY = 20  # solve-study states: every 20th step of the reference closed loop
 HORIZONS = (10, 20, 40, 80)
 SCALING_STEPS = 30
+REPEATS = 3
+STUDY_DIR = "study"
 
 
 def _log(message: str) -> None:
     print(f"  {message}", file=sys.stderr, flush=True)
 
 
-def run_compare(out: Path, scenarios: tuple[str, ...] = DEFAULT_SCENARIOS,
-                configs: list[Configuration] | None = None, horizons: tuple[int, ...] = HORIZONS,
-                steps: int | None = None, theorem: bool = True, progress: Callable[[str], None] = _log) -> Path:
-    """Run the comparison into ``out/results`` and return that directory."""
+@dataclass
+class CompareOutcome:
+    results: Path
+    study: StudyOutcome
+
+
+def compare_runs(scenarios: tuple[str, ...], configs: list[Configuration], steps: int | None,
+                 repeats: int = REPEATS, time_limit_s: float = DEFAULT_TIME_LIMIT_S) -> list[RunSpec]:
+    """The comparison's runs: the reference closed loop once per scenario, then every configuration
+    ``repeats`` times, repeat-major (the repetitions interleave across configurations)."""
+    points = []
+    for name in scenarios:
+        tables = base_table(name)
+        tables.pop("solver", None)
+        if steps is not None:
+            tables.setdefault("sim", {})["duration"] = steps * float(tables.get("mpc", {}).get("dt", 0.1))
+        points.append(ScenarioPoint(name, 0, tables, {}, {}))
+
+    def steps_of(point: ScenarioPoint, config: Configuration) -> int:
+        sc = load_builtin(point.family)
+        if steps is not None:
+            return steps
+        return config.backend.compare_steps or sc.steps
+
+    ref = reference()
+    has_ref = any(c.label == ref.label and c.options in ({}, dict(ref.options)) for c in configs)
+    # In a comparison, the reference backend's label is the reference configuration (tight tolerance).
+    runs = [] if has_ref else [make_run(p, ref.label, {}, steps_of(p, ref), time_limit_s, 0, role="reference")
+                               for p in points]
+    for r in range(repeats):
+        for p in points:
+            for c in configs:
+                role = "reference" if c.label == ref.label else "study"
+                runs.append(make_run(p, c.label, {}, steps_of(p, c), time_limit_s, r, role=role))
+    return runs
+
+
+def _median_repeat(rows: list[dict]) -> dict:
+    timed = sorted(rows, key=lambda r: (r["median_solve_ms"] is None, r["median_solve_ms"] or 0.0, r["repeat"]))
+    return timed[(len(timed) - 1) // 2] if all(r["median_solve_ms"] is not None for r in timed) else timed[0]
+
+
+def _log_of(folder: Path, row: dict, problem) -> ClosedLoopLog | None:
+    """A closed loop read back from the store (its trajectory file), as the runner logged it."""
+    import math
+
+    if not row.get("trajectory"):
+        return None
+    df = store.read_trajectory(folder, row["trajectory"])
+    records = []
+    for rec in df.to_dict("records"):
+        out = {}
+        for k, v in rec.items():
+            if isinstance(v, float) and math.isnan(v):
+                continue
+            if k == "success":
+                v = v is True or str(v) == "True"
+            out[k] = v
+        records.append(out)
+    return ClosedLoopLog(problem, row["backend"], records)
+
+
+def _write_run_dirs(results: Path, folder: Path, rows: list[dict], problems: dict) -> None:
+    """results/runs/<scenario>/<label>/ from the store; other run directories there are removed."""
+    import json
+
+    keep = set()
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in rows:  # every configuration, the reference's included
+        groups.setdefault((r["family"], r["solver"]), []).append(r)
+    for (scenario, label), rs in groups.items():
+        row = _median_repeat(rs)
+        log = _log_of(folder, row, problems[scenario])
+        if log is None or len(log.rows) < 2:
+            continue
+        target = results / "runs" / scenario / label
+        write_run(log, target, json.loads(row["record"]))
+        keep.add(target)
+    runs_dir = results / "runs"
+    if runs_dir.is_dir():
+        for scen in runs_dir.iterdir():
+            if not scen.is_dir():
+                continue
+            for d in scen.iterdir():
+                if d.is_dir() and d not in keep and (d / "run.json").exists():
+                    shutil.rmtree(d)  # a run of another comparison in this DIR
+            if not any(scen.iterdir()):
+                scen.rmdir()
+
+
+def compare(out: Path, scenarios: tuple[str, ...] = DEFAULT_SCENARIOS, configs: list[Configuration] | None = None,
+            horizons: tuple[int, ...] = HORIZONS, steps: int | None = None, theorem: bool = True,
+            progress: Callable[[str], None] = _log, repeats: int = REPEATS, workers: int | None = 1,
+            dask: str | None = None, fresh: bool = False, show_progress: bool = True) -> CompareOutcome:
+    """Run the comparison into ``out`` (the study in out/study, the result files in out/results)."""
     configs = configs or configurations()
     results = out / "results"
     results.mkdir(parents=True, exist_ok=True)
+    folder = out / STUDY_DIR
     write_json(results / "environment.json", environment())
+    start = time.perf_counter()
+    runs = compare_runs(scenarios, configs, steps, repeats)
+    spec = StudySpec(name="compare", base={}, base_name=",".join(scenarios), solvers=[c.label for c in configs],
+                     steps=steps, time_limit_s=DEFAULT_TIME_LIMIT_S, repeats=repeats, seed=0, options={}, families=[],
+                     source={"compare": {"scenarios": list(scenarios), "solvers": [c.label for c in configs],
+                                         "steps": steps, "repeats": repeats}})
+    progress(f"closed loops: {len(runs)} runs ({len(configs)} configurations × {len(scenarios)} scenarios × "
+             f"{repeats} repeats, and the reference closed loop of each scenario)")
+    outcome = run_study(spec, folder, workers=workers, dask=dask, fresh=fresh, extra_runs=runs,
+                        progress=show_progress)
+    problems = {name: build_problem(load_builtin(name)) for name in scenarios}
+    _write_run_dirs(results, folder, outcome.rows, problems)
+
+    inputs_file = results / ".inputs.json"
+    key = digest({"scenarios": scenarios, "configs": [[c.label, dict(c.options)] for c in configs],
+                  "steps": steps, "horizons": list(horizons), "theorem": theorem,
+                  "runs": sorted(r["run_key"] for r in outcome.rows)})
+    previous = inputs_file.read_text(encoding="utf-8").strip() if inputs_file.is_file() else ""
+    have = all((results / f).is_file() for f in ("solves.csv",)) and (
+        not horizons or (results / "scaling.csv").is_file())
+    if previous == key and have and not fresh:
+        progress("solve study, scaling, Theorem 1 and Pareto front: unchanged inputs, kept")
+    else:
+        inputs_file.unlink(missing_ok=True)
+        for name in ("solves.csv", "scaling.csv", "theorem1.jsonl", "pareto.csv"):
+            (results / name).unlink(missing_ok=True)
+        _extras(results, folder, outcome, configs, problems, scenarios, horizons, theorem, progress, start)
+        write_text(inputs_file, key + "\n")
+    progress(f"[{time.perf_counter() - start:5.0f} s] comparison done")
+    return CompareOutcome(results, outcome)
+
+
+def _extras(results: Path, folder: Path, outcome: StudyOutcome, configs, problems, scenarios, horizons, theorem,
+            progress, start) -> None:
     solves: list[dict] = []
     scaling: list[dict] = []
-    start = time.perf_counter()
-    built = {}
     for name in scenarios:
-        problem = built[name] = build_problem(load_builtin(name))
-        logs = {}
-        for i, config in enumerate(configs, 1):
-            progress(f"[{time.perf_counter() - start:5.0f} s] {name}: closed loop {i}/{len(configs)} {config.label}")
-            try:
-                solver = config.make()
-            except Exception as exc:  # noqa: BLE001 - one backend that cannot start does not end the comparison
-                progress(f"{config.label}: not run ({exc})")
-                continue
-            log = run_closed_loop(problem, solver, steps=steps)
-            summary = write_run(log, results / "runs" / name / config.label, config.record())
-            logs[config.label] = log
-            progress(f"{config.label}: {summary['failed_steps']} failed of {summary['steps']}, "
-                     f"median {1e3 * (summary['median_solve_time_s'] or float('nan')):.2f} ms per step")
-        reference_log = logs.get(reference().label) or next(iter(logs.values()), None)
+        problem = problems[name]
+        ref_row = next((r for r in outcome.rows if r["family"] == name and r["role"] == "reference"), None)
+        reference_log = _log_of(folder, ref_row, problem) if ref_row else None
         if reference_log is not None:
             samples = range(SAMPLE_EVERY, len(reference_log.rows) - 1, SAMPLE_EVERY)
+            progress(f"[{time.perf_counter() - start:5.0f} s] {name}: solve study at {len(samples)} states")
             solves += solve_study(problem, reference_log, configs, samples, progress)
             write_csv(results / "solves.csv", SOLVE_COLUMNS, solves)
         if problem.scenario.formulation == "ws" and horizons:
             scaling += scaling_study(problem, configs, horizons, SCALING_STEPS, progress=progress)
             write_csv(results / "scaling.csv", SCALING_COLUMNS, scaling)
-    ws = next((n for n, pb in built.items() if pb.scenario.formulation == "ws"), None)
+    if not (results / "solves.csv").is_file():
+        write_csv(results / "solves.csv", SOLVE_COLUMNS, [])
+    ws = next((n for n, pb in problems.items() if pb.scenario.formulation == "ws"), None)
     if ws is not None and theorem:
-        problem = built[ws]
+        problem = problems[ws]
         converged = [c for c in configs if not c.closed_loop_only]
         progress(f"[{time.perf_counter() - start:5.0f} s] {ws}: Theorem 1 cases for {', '.join(c.label for c in converged)}")
         cases, _ = cross_backend(problem, converged, options={c.label: tight_options(c) for c in converged})
@@ -83,5 +222,11 @@ def run_compare(out: Path, scenarios: tuple[str, ...] = DEFAULT_SCENARIOS,
         progress(f"[{time.perf_counter() - start:5.0f} s] {ws}: Pareto front ({reference().label})")
         rows, _ = pareto_study(problem, reference().make())
         write_pareto_csv(rows, results / "pareto.csv")
-    progress(f"[{time.perf_counter() - start:5.0f} s] comparison done")
-    return results
+
+
+def run_compare(out: Path, scenarios: tuple[str, ...] = DEFAULT_SCENARIOS,
+                configs: list[Configuration] | None = None, horizons: tuple[int, ...] = HORIZONS,
+                steps: int | None = None, theorem: bool = True, progress: Callable[[str], None] = _log,
+                **kw) -> Path:
+    """Run the comparison into ``out`` and return ``out/results`` (the files the comparison report reads)."""
+    return compare(out, scenarios, configs, horizons, steps, theorem, progress, **kw).results

@@ -162,7 +162,7 @@ class MOMPCController:
         alpha_prev, plan = self._ws_prev
         Z0, U0 = self._shifted_candidate(plan, z0)
         J_alpha = float(np.dot((alpha_prev, 1.0 - alpha_prev), ocp.evaluate(Z0, U0, P)))
-        shift_stats = {"shift_terminal_error": self._terminal_error(Z0[-1])}
+        shift_stats = {"shift_terminal_error": self._terminal_error(Z0[-1], P[-1])}
         prev = plan.shifted()
         guess = Guess(Z0, U0, prev.lam_dyn, prev.lam_u, prev.lam_z, prev.nu)
         stages: list[dict] = []
@@ -199,10 +199,19 @@ class MOMPCController:
         U0 = np.vstack([plan.U[1:], self.problem.kappa(plan.Z[-1])])
         return self.problem.ocp.rollout(z0, U0), U0
 
-    def _terminal_error(self, zN: np.ndarray) -> float:
-        """Distance of z_N outside the terminal set (∞-norm): whether Ũ⁰ is feasible."""
-        lb, ub = self.problem.ocp.terminal_bounds
-        return float(np.max(np.maximum(0.0, np.maximum(lb - zN, zN - ub)), initial=0.0))
+    def _terminal_error(self, zN: np.ndarray, pN: np.ndarray) -> float:
+        """How far z_N lies outside the terminal set: whether Ũ⁰ is feasible.
+
+        The ∞-norm distance outside the terminal bounds; with a terminal inequality g_N ≤ 0
+        (``terminal = "lqr"``: g_N = ξ̃ᵀPξ̃/c − 1) the larger of that and max(0, g_N).
+        """
+        ocp = self.problem.ocp
+        lb, ub = ocp.terminal_bounds
+        err = float(np.max(np.maximum(0.0, np.maximum(lb - zN, zN - ub)), initial=0.0))
+        if ocp.terminal_inequality is not None:
+            g = np.asarray(ocp.terminal_inequality(zN, pN)).ravel()
+            err = max(err, float(np.max(np.maximum(0.0, g), initial=0.0)))
+        return err
 
     def _finish_ws(self, r: SolveResult, P: np.ndarray, stages: list[dict], alpha: float, alpha_d: float,
                    J_alpha: float, feasible: float, shift_stats: dict[str, float]) -> Decision:
@@ -213,11 +222,13 @@ class MOMPCController:
         return d
 
     def _decide_theorem3(self, z0: np.ndarray, P: np.ndarray, r1: SolveResult, stages: list[dict]) -> Decision:
-        """(30b) with Theorem 3's ε = L1(ξ̃₋₁,₀, ω̃*₋₁,₀) − ξ̃ᵀ Q_ε ξ̃, clamped at 0.
+        """(30b) with Theorem 3's ε = L1(ξ̃₋₁,₀, ω̃*₋₁,₀) − ξ̃ᵀ Q_ε ξ̃, clamped.
 
-        ε < 0 would make (30b) infeasible; ε = 0 keeps the proof's bound J1(Ũ*) ≤ J1*.
-        At t = 0 (no previous step) ε follows the scenario's fixed rule (20). Should
-        stage 2 fail, the stage-1 solution is applied: it is feasible for (30b).
+        ε = max(0, min(ε_raw, epsilon_max) + epsilon_offset): the upper clamp and the
+        constant are the authors' code's (15 and 5 there; off by default: no upper clamp,
+        offset 0). ε < 0 would make (30b) infeasible; ε = 0 keeps the proof's bound
+        J1(Ũ*) ≤ J1*. At t = 0 (no previous step) ε follows the scenario's fixed rule (20).
+        Should stage 2 fail, the stage-1 solution is applied: it is feasible for (30b).
         """
         pb = self.problem
         J1_star = float(r1.J[0])
@@ -228,8 +239,14 @@ class MOMPCController:
             eps_raw = pb.theorem3_epsilon(*self._last_step, z0)
             Z0, U0 = self._shifted_candidate(self._plan, z0)
             shift_stats = {"J1_shift": float(pb.ocp.evaluate(Z0, U0, P)[0]),
-                           "shift_terminal_error": self._terminal_error(Z0[-1])}
-        delta = J1_star + max(0.0, eps_raw)
+                           "shift_terminal_error": self._terminal_error(Z0[-1], P[-1])}
+        if self._last_step is None:
+            eps = max(0.0, eps_raw)
+        else:
+            sc = pb.scenario
+            capped = eps_raw if sc.epsilon_max is None else min(eps_raw, sc.epsilon_max)
+            eps = max(0.0, capped + sc.epsilon_offset)
+        delta = J1_star + eps
         r2 = self._solve(z0, P, Scalarization((0.0, 1.0), ((0, delta),)), self._stage2_guess(r1))
         stages.append(_stage_record("lo2", r2))
         stage2_ok = r2.success
@@ -251,7 +268,7 @@ CONTROLLER_STATS = {
     "alpha_feasible": ("-", "(28): 1 when a feasible α was found, else 0"),
     "alpha_solves": ("-", "(28): WS solves this step took"),
     "shift_terminal_error": ("-", "distance of the shifted plan's z_N outside the terminal set (∞-norm)"),
-    "epsilon_raw": ("-", "Theorem 3's ε before the clamp at 0"),
+    "epsilon_raw": ("-", "Theorem 3's ε before the clamps (at 0, at epsilon_max) and the offset"),
     "epsilon": ("-", "ε applied: δ − J1*"),
     "stage2_success": ("-", "Theorem 3: 1 when LO stage 2 succeeded, else 0 (stage 1's plan applied)"),
     "J1_shift": ("-", "Theorem 3: J1 of the shifted previous plan"),

@@ -13,7 +13,11 @@ lbx ≤ z_k ≤ ubx (k ≥ 1, the terminal set at k = N) are general constraints
 estimated by non-negative least squares on the components of ∇L that no input
 bound holds, over the state bounds active within ``active_tol``; the multipliers ν of
 the objective bounds likewise when they are not given, so that a solver's ν can be
-checked against the problem's. Gradients come by AD of the rollout.
+checked against the problem's. The optional terminal inequality g_N(z_N, p_N) ≤ 0 of the
+OCP (problems/ocp.py) is treated like the state bounds: its violation is reported
+(``terminal_violation``), its rows active within ``active_tol`` (or violated) get
+multipliers by the same least squares, and their complementarity is checked.
+Gradients come by AD of the rollout.
 """
 
 from __future__ import annotations
@@ -38,14 +42,16 @@ class KKTReport:
     gradient_norm: float  # ‖∇f‖∞
     state_violation: float  # max violation of the state bounds
     nu: np.ndarray  # the objective-bound multipliers used: given, or estimated from the problem
+    terminal_violation: float = 0.0  # max(0, g_N): the terminal inequality, when the OCP has one
 
     @property
     def worst(self) -> float:
         return max(self.stationarity, self.bound_violation, self.constraint_violation,
-                   self.complementarity, self.dual_feasibility, self.state_violation)
+                   self.complementarity, self.dual_feasibility, self.state_violation, self.terminal_violation)
 
 
-def _gradient_function(N: int, nx: int, nu: int, n_p: int, dynamics, objective_expressions) -> ca.Function:
+def _gradient_function(N: int, nx: int, nu: int, n_p: int, dynamics, objective_expressions,
+                       terminal_inequality=None) -> ca.Function:
     Us = ca.SX.sym("U", nu, N)
     z0 = ca.SX.sym("z0", nx)
     Ps = ca.SX.sym("P", n_p, N + 1)
@@ -54,13 +60,18 @@ def _gradient_function(N: int, nx: int, nu: int, n_p: int, dynamics, objective_e
         Z.append(dynamics(Z[-1], Us[:, k]))
     J = ca.vertcat(*objective_expressions(ca.horzcat(*Z), Us, Ps))
     states = ca.vertcat(*Z[1:])
-    return ca.Function("grad", [z0, Us, Ps], [J, ca.jacobian(J, ca.vec(Us)), states, ca.jacobian(states, ca.vec(Us))])
+    g = ca.SX(0, 1) if terminal_inequality is None else terminal_inequality(Z[-1], Ps[:, N])
+    return ca.Function("grad", [z0, Us, Ps], [J, ca.jacobian(J, ca.vec(Us)), states, ca.jacobian(states, ca.vec(Us)),
+                                               g, ca.jacobian(g, ca.vec(Us))])
 
 
 def objective_gradients(ocp: OCP, x0: np.ndarray, P: np.ndarray, U: np.ndarray) -> tuple[np.ndarray, ...]:
-    """(J_i(U), ∇_U J_i(U), z_1 … z_N, ∂(z_1 … z_N)/∂U), U flattened stage by stage."""
+    """(J_i(U), ∇_U J_i(U), z_1 … z_N, ∂(z_1 … z_N)/∂U, g_N, ∂g_N/∂U), U flattened stage by stage.
+
+    g_N is the OCP's terminal inequality at z_N(U) (empty without one).
+    """
     fun = per_ocp(ocp, "kkt-gradients", lambda: _gradient_function(
-        ocp.N, ocp.nx, ocp.nu, ocp.np_stage, ocp.dynamics, ocp.objective_expressions))
+        ocp.N, ocp.nx, ocp.nu, ocp.np_stage, ocp.dynamics, ocp.objective_expressions, ocp.terminal_inequality))
     return tuple(np.asarray(v) for v in fun(x0, U.T, P.T))
 
 
@@ -84,8 +95,9 @@ def kkt_report(
     solver's ν) or, with ``nu=None``, estimated from the problem like the
     state-bound multipliers (``KKTReport.nu``).
     """
-    J, G, Zs, dZ = objective_gradients(ocp, x0, P, U)
-    J = J.ravel()
+    J, G, Zs, dZ, gN, dgN = objective_gradients(ocp, x0, P, U)
+    J, gN = J.ravel(), gN.ravel()
+    dgN = dgN.reshape(len(gN), U.size)
     grad_f = np.asarray(scal.weights, dtype=float) @ G
     grad_L = grad_f.copy()
     u, zs = U.ravel(), Zs.ravel()
@@ -109,6 +121,10 @@ def kkt_report(
         for i in np.nonzero(_near(zs, bound, active_tol))[0]:
             rows.append(sign * dZ[i])
             gaps.append(zs[i] - bound[i])
+    # The terminal inequality g_N ≤ 0: rows active within active_tol, or violated.
+    for i in np.nonzero(_near(gN, np.zeros_like(gN), active_tol) | (gN > 0))[0]:
+        rows.append(dgN[i])
+        gaps.append(gN[i])
     mult = np.zeros(len(rows))
     if rows:
         A = np.array(rows)
@@ -133,4 +149,5 @@ def kkt_report(
         gradient_norm=gnorm,
         state_violation=float(max(0.0, np.max(lbx - zs), np.max(zs - ubx))),
         nu=nu,
+        terminal_violation=float(np.max(np.maximum(0.0, gN), initial=0.0)),
     )

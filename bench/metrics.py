@@ -9,13 +9,14 @@ Definitions and thresholds: docs/validation.md.
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass
 from pathlib import Path as FsPath
 from typing import Any, Callable, Sequence
 
 import numpy as np
 import pandas as pd
+
+from reports.read import RUN, TRAJECTORY, read_json, read_table, true_mask
 
 CONVERGED_M = 0.05  # path error below which the vehicle counts as on the path [m]
 SURGE_TOL_MPS = 0.05  # |u − u_r| below which the surge counts as settled [m/s]
@@ -93,11 +94,6 @@ def _col(df: pd.DataFrame, name: str) -> np.ndarray:
     return pd.to_numeric(df[name], errors="coerce").to_numpy(dtype=float)
 
 
-def _success(df: pd.DataFrame) -> np.ndarray:
-    """The success column as booleans: True/False from a log, "True"/"False" from a CSV."""
-    return df["success"].map(lambda v: v is True or v is np.True_ or str(v) == "True").to_numpy(dtype=bool)
-
-
 def path_point_function(path_spec: dict) -> Callable[[float], np.ndarray]:
     """p(s) of a run.json ``path`` entry."""
     from problems.paths import make_path, path_function  # only needed when reading result files
@@ -128,7 +124,7 @@ def metrics_from_table(df: pd.DataFrame, run_meta: dict, path_point: Callable[[f
     err = path_error_column(df, path_point)
     applied = slice(0, len(df) - 1)
     dt = np.diff(t)
-    success = _success(df)[applied]
+    success = true_mask(df["success"])[applied] if "success" in df else np.zeros(len(df) - 1, bool)
     forces = np.column_stack([_col(df, c)[applied] for c in ("Fu", "Fv", "Fr")])
     second = run_meta.get("switches", {}).get("path_dynamics") == "second-order"
     # The path speed: the input v_s under (10), the state ṡ under (39).
@@ -203,9 +199,9 @@ def metrics_from_table(df: pd.DataFrame, run_meta: dict, path_point: Callable[[f
 
 
 def read_run(run_dir: str | FsPath) -> tuple[pd.DataFrame, dict]:
-    """trajectory.csv and run.json of a run directory."""
+    """trajectory.csv and run.json of a run directory, through the reports' typed reader."""
     run_dir = FsPath(run_dir)
-    return pd.read_csv(run_dir / "trajectory.csv"), json.loads((run_dir / "run.json").read_text())
+    return read_table(run_dir / "trajectory.csv", TRAJECTORY), read_json(run_dir / "run.json", RUN)
 
 
 def metrics_from_files(run_dir: str | FsPath) -> dict:

@@ -94,10 +94,9 @@ def _mark_failed_times(ax: Axes, t: np.ndarray, mask: np.ndarray, label: bool) -
     return True
 
 
-def _mark_failures(ax: Axes, t: np.ndarray, v: np.ndarray, mask: np.ndarray) -> None:
-    """Failed steps on the curve where it has a value there, else on the bottom edge."""
-    if not _mark_failed(ax, t, v, mask, label=True):
-        _mark_failed_times(ax, t, mask, label=True)
+def _mark_failures(ax: Axes, t: np.ndarray, v: np.ndarray, mask: np.ndarray, label: bool) -> bool:
+    """Failed steps on the curve where it has a value there, else on the bottom edge; whether any were drawn."""
+    return _mark_failed(ax, t, v, mask, label) or _mark_failed_times(ax, t, mask, label)
 
 
 def _legend(ax: Axes, **kw: Any) -> None:
@@ -109,14 +108,17 @@ def _legend(ax: Axes, **kw: Any) -> None:
 
 
 def _union_legend(axes: Sequence[Axes]) -> None:
-    """One legend on the first panel: the union of every panel's entries, marker entries last."""
-    entries: dict[str, Any] = {}
-    for ax in axes:
+    """One legend on the first panel: its entries, then those only other panels have; marker entries last."""
+    entries = list(zip(*axes[0].get_legend_handles_labels()))
+    seen = {lab for _, lab in entries}
+    for ax in axes[1:]:
         for h, lab in zip(*ax.get_legend_handles_labels()):
-            entries.setdefault(lab, h)
-    labels = sorted(entries, key=lambda lab: lab in _LAST_ENTRIES)
-    if labels:
-        axes[0].legend([entries[lab] for lab in labels], labels, fontsize="small", **_OUTSIDE)
+            if lab not in seen:
+                entries.append((h, lab))
+                seen.add(lab)
+    entries.sort(key=lambda e: e[1] in _LAST_ENTRIES)
+    if entries:
+        axes[0].legend([h for h, _ in entries], [lab for _, lab in entries], fontsize="small", **_OUTSIDE)
 
 
 def _steps(v: np.ndarray) -> np.ndarray:
@@ -220,11 +222,12 @@ def plot_inputs(runs: Run | Sequence[Run], out_png: str | Path, title: str) -> N
     single = len(runs) == 1
     fig, axes = plt.subplots(4, 1, sharex=True, figsize=(9.5, 8.5))
     for ax, (col, ylabel) in zip(axes, _INPUT_PANELS):
+        marked = False
         for i, run in enumerate(runs):
             t, v = _col(run, "t"), _steps(_col(run, col))
             ax.plot(t, v, drawstyle="steps-post", color=_color(i), lw=1.3 if single else 1.1,
                     alpha=1.0 if single else 0.85, label="input (held on $[t_k, t_{k+1})$)" if single else run.label)
-            _mark_failures(ax, t, v, run.failed)
+            marked |= _mark_failures(ax, t, v, run.failed, label=not marked)
         _draw_bounds(ax, col, runs)
         ax.set_ylabel(ylabel)
         ax.grid(True, alpha=0.3)
@@ -251,14 +254,14 @@ def plot_value_functions(runs: Run | Sequence[Run], out_png: str | Path, title: 
              ("$J_2^*$ (stage 2)" if is_lo else "$J_2$", "speed-assignment cost"))
     fig, axes = plt.subplots(2, 1, sharex=True, figsize=(9.5, 6))
     for k, (ax, (name, what)) in enumerate(zip(axes, names)):
-        drawn = False
+        drawn = marked = False
         for i, run in enumerate(runs):
             t, v = _col(run, "t"), _positive(_j1(run)[0] if k == 0 else _col(run, "J2"))
             if np.isfinite(v).any():
                 ax.semilogy(t, v, color=("C0", "C1")[k] if single else _color(i), lw=1.4 if single else 1.2,
                             marker="." if single else None, ms=3, label=name if single else run.label)
                 drawn = True
-            _mark_failures(ax, t, v, run.failed)
+            marked |= _mark_failures(ax, t, v, run.failed, label=not marked)
         if not drawn:
             ax.set_yscale("log")
             ax.text(0.5, 0.5, f"no positive values of {name}", transform=ax.transAxes, ha="center", va="center")

@@ -198,7 +198,7 @@ RUN = ObjectSchema("run.json", {
 })
 SUMMARY = ObjectSchema("summary.json", {
     **{k: _opt("integer") for k in ("steps", "failed_steps", "J1_star_increases")},
-    "inputs_within_bounds": _opt("boolean"),
+    "inputs_within_bounds": _opt("boolean"), "run_status": _opt("string"),
     **{k: _opt("number") for k in (
         "final_path_error", "rms_path_error_second_half", "mean_surge_last_5s", "max_abs_force", "min_vs",
         "median_solve_time_s", "p95_solve_time_s", "max_solve_time_s", "convergence_time_s",

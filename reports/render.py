@@ -26,7 +26,7 @@ COLUMN_TITLES = {
     "max_abs_gap": "|objective gap| max", "rounds": "rounds", "max_kkt": "KKT residual max", "agree_rate": "agrees",
     "agreement_tol": "agreement tol", "horizon": "N", "median_step_s": "median [ms]", "p95_step_s": "p95 [ms]",
     "slope": "slope", "epsilon": "ε", "case": "case", "nu": "ν", "alpha": "α", "kkt_ws_at_lo": "KKT of WS at LO",
-    "warm_dU": "warm ΔU", "cold_dU": "cold ΔU", "all_success": "all solves ok",
+    "warm_dU": "warm ΔU", "cold_dU": "cold ΔU", "all_success": "all solves ok", "run_status": "run status",
 }
 _SCIENTIFIC = ("max_abs_gap", "median_abs_gap", "max_kkt", "max_constraint_violation", "kkt_ws_at_lo", "warm_dU",
                "cold_dU", "agreement_tol")

@@ -288,6 +288,7 @@ class DoMpcSolver:
         stats = mpc.solver_stats
         X = w[b.ix]
         Z, U = X[:, :nx].copy(), w[b.iu].copy()
+        Z[0] = x0  # do-mpc's z_0 = x̂ is an equality constraint: it holds to rounding (1e-36), made exact
         lam_dyn = np.vstack([lg[:1, :nx], -lg[1:, :nx]])
         lam_z = lx[b.ix[:, :nx]].copy()
         lam_z[0] = 0.0

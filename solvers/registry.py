@@ -122,7 +122,8 @@ class Configuration:
 
     @property
     def is_reference(self) -> bool:
-        return self.backend.reference_options is not None and dict(self.options) == dict(self.backend.reference_options)
+        """Whether this is the reference backend (at any options: its runs are what speed-ups divide)."""
+        return self.backend.reference_options is not None
 
     def make(self, extra: Mapping[str, Any] | None = None) -> Solver:
         return self.backend.make({**self.options, **(extra or {})})
@@ -134,7 +135,7 @@ class Configuration:
         return {
             "name": b.name, "label": self.label, "method": b.method, "options": options,
             "agreement_tol": b.agreement_tol, "approximate": self.approximate or b.approximate,
-            "reference": self.is_reference and not extra,
+            "reference": self.is_reference,
             "capabilities": {k: getattr(b.capabilities, k) for k in Capabilities.__dataclass_fields__},
             "stats": {k: {"unit": s.unit, "meaning": s.meaning} for k, s in b.stats.items()},
         }

@@ -188,6 +188,7 @@ def test_one_inputs_figure_for_one_run_or_many(runs: list[Run], tmp_path: Path, 
             assert "100" in axes[3].get_title(loc="right")
         labels = axes[0].get_legend().get_texts()
         assert [t.get_text() for t in labels][-1] == "failed step"
+        assert [t.get_text() for t in labels].count("failed step") == 1
         if many:
             assert {r.label for r in runs} <= {t.get_text() for t in labels}
     finally:

@@ -102,3 +102,21 @@ def test_heading_wrap_circle_traversed_twice_has_no_cost_spike():
         assert np.all(np.abs(r[[0, 1, 3, 4, 5, 6]]) < 1e-9)
         assert pb.logistic_alpha(z[:7]) == pytest.approx(1 / (1 + np.exp(-0.01)), rel=1e-9)
     np.testing.assert_allclose(heading_residuals, 0.1, atol=1e-9)
+
+
+@pytest.mark.parametrize("spec", PATHS, ids=lambda s: s["type"])
+def test_code_feedforward_is_37_without_its_acceleration_terms(spec):
+    """feedforward = "code": (37) less M_u̇ ṗ_u and M_ṙ ṗ_r (F_v is the same, p_v = 0 on the manifold)."""
+    from problems.manifold import code_feedforward_forces, input_feedforward
+
+    vehicle = Vehicle()
+    path = make_path(spec)
+    s, sdot = ca.SX.sym("s"), ca.SX.sym("sdot")
+    nu = zpe_state(path, s, sdot)[3:6]
+    nu_dot = ca.jacobian(nu, s) * sdot
+    f = ca.Function("f", [s, sdot], [feedforward_forces(vehicle, path, s, sdot), code_feedforward_forces(vehicle, path, s, sdot),
+                                     input_feedforward("code", vehicle, path, s, sdot, 0.7), nu_dot])
+    for s0, sd0 in ((0.3, 0.6), (1.7, 1.1), (4.0, 0.2)):
+        full, code, code2, nd = (np.asarray(a).ravel() for a in f(s0, sd0))
+        np.testing.assert_allclose(full - code, [vehicle.M_u * nd[0], 0.0, vehicle.M_r * nd[2]], atol=1e-9)
+        np.testing.assert_allclose(code2, code, atol=0)  # s̈ never enters the code's form

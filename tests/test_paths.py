@@ -189,7 +189,7 @@ def reference_spline(points) -> tuple[np.ndarray, Callable[[float], list[np.ndar
 def irregular_points(n: int, seed: int = 3) -> list[list[float]]:
     """n points with uneven spacing (0.05 to 3) and sharp turns."""
     rng = np.random.default_rng(seed)
-    steps = rng.uniform(0.05, 3.0, n - 1)[:, None] * np.exp(1j * rng.uniform(-2.0, 2.0, n - 1).cumsum())[:, None]
+    steps = rng.uniform(0.05, 3.0, n - 1) * np.exp(1j * rng.uniform(-2.0, 2.0, n - 1).cumsum())
     z = np.concatenate(([0.0], np.cumsum(steps)))
     return np.column_stack([z.real, z.imag]).tolist()
 
@@ -215,7 +215,8 @@ def test_waypoints_match_reference_spline_with_derivatives(points) -> None:
             for order, value in enumerate(f(s)):
                 np.testing.assert_allclose(value.full().ravel(), exp[order], rtol=1e-12, atol=1e-12 * scale[order],
                                            err_msg=f"{f.name()}: order {order} at s={s!r}")
-        np.testing.assert_allclose(position(path, s), exp[0], rtol=1e-12, atol=1e-12 * scale[0], err_msg=f"float s={s!r}")
+        np.testing.assert_allclose(position(path, s), exp[0], rtol=1e-12, atol=1e-12 * scale[0],
+                                   err_msg=f"float s={s!r}")
         # The straight pieces are exactly straight (values, not just within the tolerance).
         if not knots[0] <= s < knots[-1]:
             _, _, ddp, dddp = f_sx(s)

@@ -5,12 +5,10 @@ import numpy as np
 import pytest
 
 from bench.closed_loop import run_closed_loop
-from bench.metrics import summarize
 from problems.errors import ScenarioError
 from problems.ocp import Guess, Scalarization
 from solvers import make_solver
-from solvers.ipopt import IpoptSolver
-from solvers.pmp import PMPSolver, _Theta
+from solvers.pmp import Theta
 from tests.helpers import problem_for
 
 TIGHT = {"tol": 1e-10}
@@ -44,7 +42,7 @@ def ws():
     z0, P, cold = pb.start(xi)
     a = pb.logistic_alpha(xi)
     scal = Scalarization((a, 1 - a))
-    exact = IpoptSolver(TIGHT).solve(pb.ocp, z0, P, scal, cold)
+    exact = make_solver("ipopt", TIGHT).solve(pb.ocp, z0, P, scal, cold)
     assert exact.success
     return pb, z0, P, cold, scal, exact
 
@@ -53,7 +51,7 @@ def test_newton_solves_the_barrier_nlp(ws):
     """PMP (17) and IPOPT on the barrier-augmented NLP: the same problem, two methods."""
     pb, z0, P, cold, scal, exact = ws
     ocp = pb.ocp
-    r = PMPSolver({}).solve(ocp, z0, P, scal, cold)
+    r = make_solver("pmp-newton").solve(ocp, z0, P, scal, cold)
     assert r.success, r.status
     # IPOPT starts from the exactly constrained solution moved inside the box: independent of PMP.
     width = ocp.ubu - ocp.lbu
@@ -77,7 +75,7 @@ def test_gap_to_the_constrained_solution_falls_with_gamma(ws):
     pb, z0, P, cold, scal, exact = ws
     gaps = []
     for gamma in (1e-2, 1e-3, 1e-4, 1e-5):
-        r = PMPSolver({"gamma": gamma}).solve(pb.ocp, z0, P, scal, cold)
+        r = make_solver("pmp-newton", {"gamma": gamma}).solve(pb.ocp, z0, P, scal, cold)
         assert r.success, (gamma, r.status)
         gaps.append(float(np.max(np.abs(r.U - exact.U))))
     assert all(b < a / 5 for a, b in zip(gaps, gaps[1:])), gaps
@@ -88,7 +86,7 @@ def test_newton_and_cgmres_closed_loops_follow_the_path():
     logs = {name: run_closed_loop(pb, make_solver(name)) for name in ("pmp-newton", "pmp-cgmres")}
     lb, ub = pb.ocp.lbu, pb.ocp.ubu
     for name, log in logs.items():
-        s = summarize(log)
+        s = log.metrics()
         assert s["steps"] == 200 and s["failed_steps"] == 0, name
         assert s["final_path_error"] < 0.01 and s["rms_path_error_second_half"] < 0.01, (name, s)
         U = np.array([[r[k] for k in ("Fu", "Fv", "Fr", "vs")] for r in log.rows[:-1]])
@@ -109,10 +107,10 @@ def test_cgmres_update_with_a_full_krylov_space_is_the_newton_step(ws):
     """With krylov_dim = N·nu and ζΔt = 1 the update is Newton's step (forward differences aside)."""
     pb, z0, P, cold, scal, exact = ws
     ocp = pb.ocp
-    newton = PMPSolver({}).solve(ocp, z0, P, scal, cold)
-    solver = PMPSolver({"krylov_dim": ocp.N * ocp.nu, "jit": False}, method="cgmres")
+    newton = make_solver("pmp-newton").solve(ocp, z0, P, scal, cold)
+    solver = make_solver("pmp-cgmres", {"krylov_dim": ocp.N * ocp.nu, "jit": False})
     fun = solver._functions(ocp, ())
-    theta = _Theta(z0, P.T, np.asarray(scal.weights), np.zeros(0))
+    theta = Theta(z0, P.T, np.asarray(scal.weights), np.zeros(0))
     U = newton.U.T.copy()
     U[:3] *= 0.9  # off the solution, inside the bounds
     F, Jac, _ = fun.newton(U, theta, 1e-4)
@@ -126,7 +124,7 @@ def test_cgmres_update_with_a_full_krylov_space_is_the_newton_step(ws):
 def test_lo_multiplier_agrees_with_ipopt_up_to_the_barrier_bias():
     pb = problem_for("paper-lo")
     z0, P, cold = pb.start()
-    ipopt, pmp = IpoptSolver(TIGHT), PMPSolver({})
+    ipopt, pmp = make_solver("ipopt", TIGHT), make_solver("pmp-newton")
     stage1 = Scalarization((1.0, 0.0))
     r1 = ipopt.solve(pb.ocp, z0, P, stage1, cold)
     p1 = pmp.solve(pb.ocp, z0, P, stage1, cold)
@@ -167,5 +165,21 @@ def test_state_bounds_are_unsupported():
     pb = problem_for("paper-ws")
     pb = problem_for("paper-ws", conventions=replace(pb.scenario.conventions, path_dynamics="second-order"))
     z0, P, cold = pb.start()
-    r = PMPSolver({}).solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)
+    r = make_solver("pmp-newton").solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)
     assert not r.success and r.status == "unsupported: state bounds"
+
+
+def test_cached_sweeps_let_the_problem_go():
+    """The per-OCP caches (sweeps, C/GMRES memory) hold nothing that refers to the OCP."""
+    import gc
+    import weakref
+
+    pb = problem_for("paper-ws")
+    z0, P, cold = pb.start()
+    solver = make_solver("pmp-cgmres", {"jit": False})
+    first = solver.solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)
+    assert first.success and solver.solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), first.as_guess()).success
+    ref = weakref.ref(pb.ocp)
+    del pb
+    gc.collect()
+    assert ref() is None

@@ -21,7 +21,8 @@ DOCS = Path(__file__).resolve().parent.parent / "docs"
 def test_one_reference_named_by_its_record():
     refs = [b for b in backends().values() if b.reference_options is not None]
     assert len(refs) == 1 and reference().backend is refs[0]
-    assert reference().record()["reference"] and not configuration(reference().label).record()["reference"]
+    assert reference().record()["reference"] and configuration(reference().label).record()["reference"]
+    assert reference().options == dict(refs[0].reference_options)  # the reference solve study's tolerance
 
 
 def test_variant_labels_are_accepted_as_solver_names():

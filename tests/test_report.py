@@ -105,3 +105,24 @@ def test_report_cli(tmp_path, capsys):
     src = write_results(tmp_path / "in")
     assert main(["report", str(src), "--out", str(tmp_path / "o")]) == 0
     assert (tmp_path / "o" / "index.html").stat().st_size > 10_000
+
+
+def test_old_format_results_still_report(tmp_path):
+    """Files written before backend_record, vehicle and agreement_tol existed: every table, no guessed reference."""
+    res = load_results([write_results(tmp_path / "in", old_format=True)])
+    t = closed_loop_table(res).set_index("solver")
+    assert t.loc["fastqp", "failed_steps"] == 1 and math.isnan(t.loc["fastqp", "speedup_vs_reference"])
+    write_report(res, tmp_path / "o")
+    md = (tmp_path / "o" / "README.md").read_text()
+    assert "80.0 %" in md and "speed-up vs reference (median)" in md and "| reference |" not in md
+
+
+def test_a_run_ended_by_a_guard_shows_its_status(tmp_path):
+    import json
+
+    src = write_results(tmp_path / "in")
+    summary = src / "runs" / "synt-ws" / "fastqp" / "summary.json"
+    summary.write_text(json.dumps({**json.loads(summary.read_text()), "run_status": "diverged"}))
+    write_report(load_results([src]), tmp_path / "o")
+    md = (tmp_path / "o" / "README.md").read_text()
+    assert "run status" in md and "| diverged |" in md

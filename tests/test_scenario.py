@@ -29,6 +29,11 @@ def test_authors_preset_and_single_switches():
     sc = _with(mpc={"conventions": "authors"})
     c = sc.conventions
     assert (c.integrator, c.input_reference, c.stage_range, c.vs_min, c.vs_max) == ("euler", "feedforward", "1..N", -100, 100)
+    assert c.feedforward == "code" and _with().conventions.feedforward == "full"
+    assert _with(mpc={"conventions": "authors", "feedforward": "full"}).conventions.feedforward == "full"
+    with pytest.raises(ScenarioError) as err:
+        _with(mpc={"feedforward": "reduced"})
+    assert err.value.field == "mpc.feedforward"
     sc = _with(mpc={"conventions": "authors", "integrator": "rk4"}, bounds={"vs_min": 0.0})
     assert sc.conventions.integrator == "rk4" and sc.conventions.input_reference == "feedforward"
     assert sc.conventions.vs_min == 0.0 and sc.conventions.vs_max == 100.0

@@ -161,9 +161,20 @@ def test_section5_keys():
     plain = _parse()
     assert (plain.coordinates, plain.terminal, plain.epsilon_rule, plain.alpha_rule) == ("plant", "none", "fixed", "logistic")
     assert _parse(coordinates="error", terminal="box", terminal_box=[0.1] * 6).terminal_box == (0.1,) * 6
+    # The authors' conventions (stage costs on ξ_1 … ξ_N) with the error coordinates, and the code's ε options.
+    sc = _parse(coordinates="error", formulation="lo", conventions="authors", Q_eps=[0.1] * 6, epsilon_max=15,
+                epsilon_offset=5)
+    assert sc.conventions.stage_range == "1..N" and sc.conventions.feedforward == "code"
+    assert (sc.Q_eps, sc.epsilon_max, sc.epsilon_offset) == ((0.1,) * 6, 15.0, 5.0)
+    assert (plain.Q_eps, plain.epsilon_max, plain.epsilon_offset) == (None, None, 0.0)
+    assert _parse(coordinates="error", terminal="lqr").terminal == "lqr"
     for mpc, key in (({"terminal": "origin"}, "mpc.terminal"),
                      ({"coordinates": "error", "path_dynamics": "first-order"}, "mpc.path_dynamics"),
-                     ({"coordinates": "error", "conventions": "authors"}, "mpc.stage_range"),
+                     ({"coordinates": "error", "formulation": "lo", "q_eps": 0.1, "Q_eps": [0.1] * 6}, "mpc.Q_eps"),
+                     ({"coordinates": "error", "formulation": "lo", "epsilon_rule": "fixed", "epsilon_max": 1.0},
+                      "mpc.epsilon_max"),
+                     ({"coordinates": "error", "epsilon_offset": 1.0}, "mpc.epsilon_offset"),
+                     ({"epsilon_max": 1.0, "formulation": "lo"}, "mpc.epsilon_max"),
                      ({"coordinates": "error", "q_eps": 0.1}, "mpc.q_eps"),
                      ({"coordinates": "error", "formulation": "lo", "q_eps": 1.0}, "mpc.q_eps"),
                      ({"coordinates": "error", "terminal": "box"}, "mpc.terminal_box"),

@@ -8,9 +8,7 @@ from bench.kkt import kkt_report
 from problems.errors import ScenarioError
 from problems.ocp import Guess, Scalarization
 from solvers import make_solver
-from solvers.ipopt import IpoptSolver
-from solvers.qp import make_qp
-from solvers.sqp import SQPSolver
+from solvers.sqp.qp import make_qp
 from tests.helpers import problem_for
 
 TIGHT = {"tol": 1e-10}
@@ -30,7 +28,7 @@ def reference():
         if name not in cache:
             pb = problem_for(name)
             z0, P, cold = pb.start()
-            ipopt = IpoptSolver(TIGHT)
+            ipopt = make_solver("ipopt", TIGHT)
             a = pb.logistic_alpha(z0[:7])
             ws = Scalarization((a, 1 - a))
             r_ws = ipopt.solve(pb.ocp, z0, P, ws, cold)
@@ -48,7 +46,7 @@ def reference():
 @pytest.mark.parametrize("name", ["paper-ws", "paper-lo", "circle-ws"])
 def test_matches_ipopt_and_the_problems_kkt(reference, name, qp):
     pb, z0, P, cold, ws, r_ws, r1, lo, r2 = reference(name)
-    solver = SQPSolver(TIGHT, qp=qp)
+    solver = make_solver(f"sqp-{qp}", TIGHT)
     s = solver.solve(pb.ocp, z0, P, ws, cold)
     assert s.success, s.status
     assert _rel(s.U, r_ws.U) <= 1e-6
@@ -69,7 +67,7 @@ def test_matches_ipopt_and_the_problems_kkt(reference, name, qp):
 def test_cone_multiplier_is_the_objective_bound_multiplier(reference):
     """The second-order cone's dual z_t / (2√δ) at the LO solution is IPOPT's ν."""
     pb, z0, P, cold, ws, r_ws, r1, lo, r2 = reference("paper-lo")
-    solver = SQPSolver({"tol": 1e-10, "cone_switch": 0.0, "max_iter": 1}, qp="clarabel")
+    solver = make_solver("sqp-clarabel", {"tol": 1e-10, "cone_switch": 0.0, "max_iter": 1})
     solver.capture = []
     solver.solve(pb.ocp, z0, P, lo, Guess(r2.Z, r2.U, r2.lam_dyn, r2.lam_u, r2.lam_z, r2.nu * 1.01))
     structure, data, sol = solver.capture[0]
@@ -118,7 +116,8 @@ def test_native_and_cvxpy_assembly_solve_the_same_qp(reference, native, modelled
     ~3e-4 with the cone, where Clarabel stops at "AlmostSolved" on both assemblies.
     """
     pb, z0, P, cold, ws, r_ws, r1, lo, r2 = reference("paper-lo")
-    solver = SQPSolver({"max_iter": 3, "qp_tol": 1e-10, "objective_bound": bound, "cone_switch": 0.0}, qp=native)
+    solver = make_solver(f"sqp-{native}", {"max_iter": 3, "qp_tol": 1e-10, "objective_bound": bound,
+                                             "cone_switch": 0.0})
     solver.capture = []
     if which == "ws":
         solver.solve(pb.ocp, z0, P, ws, cold)
@@ -141,7 +140,7 @@ def test_native_and_cvxpy_assembly_solve_the_same_qp(reference, native, modelled
 @pytest.mark.parametrize("name", ["sqp-clarabel", "sqp-piqp"])
 def test_closed_loop_tracks_ipopt(name):
     pb = problem_for("paper-ws")
-    ref = run_closed_loop(pb, IpoptSolver())
+    ref = run_closed_loop(pb, make_solver("ipopt"))
     log = run_closed_loop(pb, make_solver(name))
     assert len(log.rows) == len(ref.rows) == 201
     assert all(r["success"] for r in log.rows[:-1])
@@ -162,8 +161,8 @@ def test_cold_start_n80_converges_to_ipopts_solution():
     pb = problem_for("paper-ws", horizon=80)
     z0, P, cold = pb.start()
     ws = Scalarization((0.5, 0.5))
-    r = IpoptSolver(TIGHT).solve(pb.ocp, z0, P, ws, cold)
-    s = SQPSolver(TIGHT).solve(pb.ocp, z0, P, ws, cold)
+    r = make_solver("ipopt", TIGHT).solve(pb.ocp, z0, P, ws, cold)
+    s = make_solver("sqp-clarabel", TIGHT).solve(pb.ocp, z0, P, ws, cold)
     assert r.success and s.success, s.status
     assert _rel(s.U, r.U) <= 1e-6
 
@@ -173,13 +172,13 @@ def test_cold_start_n160_converges_to_a_kkt_point():
     pb = problem_for("paper-ws", horizon=160)
     z0, P, cold = pb.start()
     ws = Scalarization((0.5, 0.5))
-    s = SQPSolver(TIGHT).solve(pb.ocp, z0, P, ws, cold)
+    s = make_solver("sqp-clarabel", TIGHT).solve(pb.ocp, z0, P, ws, cold)
     assert s.success, s.status
     # The single-shooting check of kkt_report loses accuracy over 160 stages (IPOPT's own
     # solution scores ~3e-6 there): IPOPT started at SQP's point confirms it instead.
-    confirm = IpoptSolver(TIGHT).solve(pb.ocp, z0, P, ws, s.as_guess())
+    confirm = make_solver("ipopt", TIGHT).solve(pb.ocp, z0, P, ws, s.as_guess())
     assert confirm.success and _rel(confirm.U, s.U) <= 1e-6
-    r = IpoptSolver(TIGHT).solve(pb.ocp, z0, P, ws, cold)
+    r = make_solver("ipopt", TIGHT).solve(pb.ocp, z0, P, ws, cold)
     assert r.success and s.objective <= r.objective * (1 + 1e-9)
 
 
@@ -189,7 +188,7 @@ def test_nan_state_is_a_failure_status(qp):
     z0, P, cold = pb.start()
     z0 = z0.copy()
     z0[1] = np.nan
-    r = SQPSolver({}, qp=qp).solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)
+    r = make_solver(f"sqp-{qp}").solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)
     assert not r.success and r.status
 
 
@@ -197,7 +196,7 @@ def test_nan_state_is_a_failure_status(qp):
 def test_infeasible_objective_bound_is_a_failure_status(reference, qp):
     pb, z0, P, cold, ws, r_ws, r1, lo, r2 = reference("paper-lo")
     bad = Scalarization((0.0, 1.0), ((0, 0.5 * r1.J[0]),))
-    r = SQPSolver({"max_iter": 30}, qp=qp).solve(pb.ocp, z0, P, bad, Guess(r1.Z, r1.U))
+    r = make_solver(f"sqp-{qp}", {"max_iter": 30}).solve(pb.ocp, z0, P, bad, Guess(r1.Z, r1.U))
     assert not r.success and r.status
 
 
@@ -207,7 +206,7 @@ def test_infeasible_objective_bound_is_a_failure_status(reference, qp):
 ])
 def test_bad_options_name_the_key(options, key):
     with pytest.raises(ScenarioError) as err:
-        SQPSolver(options)
+        make_solver("sqp-clarabel", options)
     assert err.value.field == key
 
 
@@ -215,3 +214,19 @@ def test_cone_needs_a_cone_solver():
     with pytest.raises(ScenarioError) as err:
         make_solver("sqp-piqp", {"objective_bound": "cone"})
     assert err.value.field == "solver.objective_bound"
+
+
+def test_cached_model_and_qps_let_the_problem_go():
+    """The per-OCP caches hold nothing that refers to the OCP: it is freed with its problem."""
+    import gc
+    import weakref
+
+    pb = problem_for("paper-lo")
+    z0, P, cold = pb.start()
+    lo = Scalarization((0.0, 1.0), ((0, 1e3),))
+    for name in ("sqp-clarabel", "sqp-piqp"):
+        assert make_solver(name, {"max_iter": 2}).solve(pb.ocp, z0, P, lo, cold).iterations >= 1
+    ref = weakref.ref(pb.ocp)
+    del pb
+    gc.collect()
+    assert ref() is None

@@ -157,7 +157,7 @@ class RunSpec:
         return {"run_key": self.run_key, "scenario": self.point.scenario, "plant": self.point.plant,
                 "name": f"{self.point.family}-{self.point.scenario_id}", "label": self.label,
                 "options": self.options, "steps": self.steps, "time_limit_s": self.time_limit_s,
-                "structure": self.point.structure_key()}
+                "structure": self.point.structure_key(), "role": self.role}
 
 
 @dataclass
@@ -184,30 +184,44 @@ class StudySpec:
 
     def runs(self, points: list[ScenarioPoint] | None = None) -> list[RunSpec]:
         """Every run, repeat-major then scenario then solver (timed repetitions interleaved across solvers)."""
-        from solvers import configuration
-
         points = self.points() if points is None else points
         fam_solvers = {f["name"]: f.get("solvers") or self.solvers for f in self.families}
-        resolved = {}
         for label in {s for v in fam_solvers.values() for s in v}:
-            config = configuration(label)
-            given = self.options.get(label, {})
-            try:
-                resolved[label] = config.backend.options.from_table({**config.options, **given}, config.solver).as_dict()
-            except ScenarioError as exc:
-                raise ScenarioError(f"options.{label}.{exc.field.removeprefix('solver.')}", exc.message) from None
+            resolve_options(label, self.options.get(label, {}), f"options.{label}")
         runs = []
         for r in range(self.repeats):
             for pt in points:
                 for label in fam_solvers[pt.family]:
                     steps = self.steps if self.steps is not None else _steps_of(pt.scenario)
-                    key = digest({"scenario": pt.scenario, "plant": pt.plant, "solver": label,
-                                  "options": resolved[label], "steps": steps, "repeat": r}, 20)
-                    runs.append(RunSpec(key, pt, label, dict(self.options.get(label, {})), resolved[label],
-                                        steps, self.time_limit_s, r))
+                    runs.append(make_run(pt, label, self.options.get(label, {}), steps, self.time_limit_s, r))
         if len(runs) > MAX_RUNS:
             raise ScenarioError("grid", f"gives {len(runs)} runs; at most {MAX_RUNS}")
         return runs
+
+
+def resolve_options(label: str, given: dict, where: str = "options", reference: bool = False) -> dict:
+    """Every option of the configuration's backend: its own (the reference's), then ``given`` (validated)."""
+    from solvers import configuration
+    from solvers import reference as reference_configuration
+
+    config = reference_configuration() if reference else configuration(label)
+    try:
+        return config.backend.options.from_table({**config.options, **given}, config.solver).as_dict()
+    except ScenarioError as exc:
+        raise ScenarioError(f"{where}.{exc.field.removeprefix('solver.')}", exc.message) from None
+
+
+def make_run(point: ScenarioPoint, label: str, options: dict, steps: int, time_limit_s: float, repeat: int,
+             role: str = "study") -> RunSpec:
+    """One run; its key hashes the resolved scenario, plant, configuration label, resolved options, steps, repeat.
+
+    ``role = "reference"``: the reference configuration (solvers.reference(), label ``label``), the
+    yardstick of a comparison's same-answer check.
+    """
+    resolved = resolve_options(label, options, reference=role == "reference")
+    key = digest({"scenario": point.scenario, "plant": point.plant, "solver": label, "options": resolved,
+                  "steps": steps, "repeat": repeat}, 20)
+    return RunSpec(key, point, label, dict(options), resolved, steps, time_limit_s, repeat, role)
 
 
 def _steps_of(scenario: dict) -> int:
@@ -318,6 +332,7 @@ def parse_spec(data: dict, default_name: str = "study", relative_to: Path | None
         if label not in known:
             raise ScenarioError(f"options.{label}", f"unknown solver (known: {', '.join(known)})")
         _table(f"options.{label}", table)
+        resolve_options(label, table, f"options.{label}")
 
     top = {k: data[k] for k in ("set", "grid", "random") if k in data}
     if "family" in data:
@@ -490,6 +505,10 @@ def _point(spec: StudySpec, family: str, index: int, values: dict[str, tuple[str
             _set(tables, where, key, value)
     if start:
         _apply_start(tables, start)
+    if spec.steps is not None:  # the run's length is the scenario's: `mompc simulate` of its file runs as many steps
+        dt = tables.get("mpc", {}).get("dt", 0.1)
+        if isinstance(dt, (int, float)) and not isinstance(dt, bool) and dt > 0:
+            tables.setdefault("sim", {})["duration"] = spec.steps * float(dt)
     plant_settings = _plant(plant, spec.seed)
     try:
         parse_scenario(copy.deepcopy(tables), name=f"{family}-{index}")

@@ -22,7 +22,9 @@ def number(x: float) -> str:
 def names(items: Iterable[str]) -> str:
     """a; a and b; a, b and c."""
     items = list(dict.fromkeys(items))
-    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1] if items else ""
+    if len(items) < 2:
+        return "".join(items)
+    return ", ".join(items[:-1]) + " and " + items[-1]
 
 
 def reference_names(runs: Sequence[Run], benchmarks: pd.DataFrame | None) -> list[str]:

@@ -125,6 +125,8 @@ def _closed_loops(doc: Doc, runs: list[Run], closed: pd.DataFrame, scenario: str
     rows = closed[closed["scenario"] == scenario].drop(columns="scenario")
     if rows["reference"].isna().all():  # not recorded: the note below says so
         rows = rows.drop(columns="reference")
+    if rows["run_status"].fillna("completed").eq("completed").all():
+        rows = rows.drop(columns="run_status")  # shown only where a guard ended a run
     doc.heading(f"Scenario {scenario}: closed loop")
     doc.para(notes.missing_reference(runs), note=True)
     doc.table(rows, _speedup_title(reference_labels(rows)))
@@ -180,6 +182,8 @@ def _benchmarks(doc: Doc, benchmarks: pd.DataFrame | None) -> None:
     if benchmarks is None or benchmarks.empty:
         return
     table = benchmark_table(benchmarks)
+    if table["reference"].isna().all():  # not recorded: the note below says so
+        table = table.drop(columns="reference")
     doc.heading("pytest-benchmark runs")
     doc.para(notes.missing_benchmark_reference(benchmarks), note=True)
     doc.table(table, _speedup_title(reference_labels(table)))

@@ -62,7 +62,7 @@ def _run_row(run: Run) -> dict[str, Any]:
         "rt_violations": int(np.sum(times > dt)) if np.isfinite(dt) else 0,
         "rms_path_error_m": s.get("rms_path_error_second_half"), "final_path_error_m": s.get("final_path_error"),
         "mean_surge_last_5s": s.get("mean_surge_last_5s"), "convergence_time_s": s.get("convergence_time_s"),
-        "max_constraint_violation": s.get("max_constraint_violation"),
+        "max_constraint_violation": s.get("max_constraint_violation"), "run_status": s.get("run_status"),
     }
 
 

@@ -13,15 +13,19 @@ imports from the wheel's folder: here nothing of that reaches the caller, whose 
 casadi stays the only one loaded. The acados model of the OCP (docs/formats.md, the
 stage-wise form), as this module writes it:
 
-* state x = (z, a_j for each bounded objective j), input u, parameters per stage
-  q = (p_k, c, W_1,k … W_m,k, W_1,N … W_m,N): the weights and the scalarisation are
+* state x = (z, a_j for each bounded objective j), input v = u / D (D: the input scale,
+  solvers/acados/build.py), parameters per stage q = (p_k, c, W_1,k … W_m,k,
+  W_1,N … W_m,N [, g, e_k, p_k+1]): the weights, the scalarisation and the scales are
   parameters, so one build serves every weight and every WS/LO solve of a structure;
-* DISCRETE dynamics z⁺ = F(z, u), a_j⁺ = a_j + r_jᵀ diag(W_j,k) r_j (J_j's stage terms
-  accumulated; a_0 = 0 is part of x̂), tf = N so acados' stage-cost factor tf/N is 1;
+* DISCRETE dynamics z⁺ = F(z, u) and, for a bounded J_j, a_j⁺ = a_j + g_j (ℓ_j(z, u, p_k)
+  + e_k ℓ_j,N(F(z, u), p_k+1)), e_k = 1 on stage N−1 only: a_j accumulates J_j's stage terms
+  and, on the last step, its terminal term, so a_j,N = g_j J_j (a_0 = 0 is part of x̂);
+  tf = N, so acados' stage-cost factor tf/N is 1;
 * cost NONLINEAR_LS with y = (√(c_i W_i,k) ∘ r_i)_i, W = 2I, yref = 0 (0.5‖y‖²_W is
   Σ c_i J_i's stage term; the terminal one likewise), or EXTERNAL with the same sum;
-* J_j ≤ δ_j exactly: the terminal nonlinear constraint h_e = a_j + r_j,Nᵀ diag(W_j,N) r_j,N
-  ≤ δ_j, whose multiplier is ν_j of L = f + ν (J_j − δ_j);
+* J_j ≤ δ_j exactly, as the terminal state bound a_j,N ≤ g_j δ_j (a box constraint, which
+  CONVEXIFY's dual correction handles; a nonlinear terminal constraint it does not), whose
+  multiplier gives ν_j of L = f + ν (J_j − δ_j);
 * z_0 = x̂ as the stage-0 bounds on every component; input bounds on every stage; the
   finite state bounds on stages 1 … N−1, the finite terminal bounds on stage N.
 """
@@ -64,30 +68,42 @@ def build_ocp(spec: dict):
     res = [ca.Function.deserialize(s) for s in spec["stage_residuals"]]
     resN = [ca.Function.deserialize(s) for s in spec["terminal_residuals"]]
 
-    z, u = ca.SX.sym("z", nx), ca.SX.sym("u", nu)
+    z, v = ca.SX.sym("z", nx), ca.SX.sym("v", nu)
+    D = np.asarray(spec["u_scale"], float)
+    u = D * v  # the model's input is v = u / D (see solvers/acados/build.py, input scaling)
     a = ca.SX.sym("a", len(bounded))
     p = ca.SX.sym("p", npar)
     c = ca.SX.sym("c", no)
     W = [ca.SX.sym(f"W{i}", nr[i]) for i in range(no)]
     WN = [ca.SX.sym(f"WN{i}", nrN[i]) for i in range(no)]
-    q = ca.vertcat(p, c, *W, *WN)
     r = [f(z, u, p) for f in res]
     rN = [f(z, p) for f in resN]
     stage_terms = [ca.dot(W[i] * r[i], r[i]) for i in range(no)]
     terminal_terms = [ca.dot(WN[i] * rN[i], rN[i]) for i in range(no)]
+    extra, growth = [], []
+    if bounded:
+        g = ca.SX.sym("g", len(bounded))  # the scale of each accumulator (and so of its bound)
+        e = ca.SX.sym("e")  # 1 on stage N−1, where the terminal term joins the accumulator, else 0
+        p_next = ca.SX.sym("p_next", npar)  # p_{k+1}: the terminal residual's parameters on stage N−1
+        extra = [g, e, p_next]
+        z_next = dyn(z, u)
+        for k, j in enumerate(bounded):
+            r_next = resN[j](z_next, p_next)
+            growth.append(a[k] + g[k] * (stage_terms[j] + e * ca.dot(WN[j] * r_next, r_next)))
+    q = ca.vertcat(p, c, *W, *WN, *extra)
 
     model = AcadosModel()
     model.name = spec["name"]
     model.x = ca.vertcat(z, a)
-    model.u = u
+    model.u = v
     model.p = q
-    model.disc_dyn_expr = ca.vertcat(dyn(z, u), *[a[k] + stage_terms[j] for k, j in enumerate(bounded)])
+    model.disc_dyn_expr = ca.vertcat(dyn(z, u), *growth)
 
     ocp = AcadosOcp()
     ocp.model = model
     ocp.dims.N = N
     ocp.parameter_values = np.zeros(q.numel())
-    if opts["cost"] == "nonlinear-ls":
+    if opts["cost"] == "NONLINEAR_LS":
         y = ca.vertcat(*[ca.sqrt(c[i] * W[i]) * r[i] for i in range(no)])
         yN = ca.vertcat(*[ca.sqrt(c[i] * WN[i]) * rN[i] for i in range(no)])
         model.cost_y_expr = model.cost_y_expr_0 = y
@@ -106,18 +122,19 @@ def build_ocp(spec: dict):
     cons = ocp.constraints
     cons.x0 = np.zeros(nxa)  # z_0 = x̂ (and a_0 = 0): bounds on every component of stage 0, set per solve
     cons.idxbu = np.arange(nu)
-    cons.lbu = np.asarray(spec["lbu"], float)
-    cons.ubu = np.asarray(spec["ubu"], float)
+    cons.lbu = np.asarray(spec["lbu"], float) / D
+    cons.ubu = np.asarray(spec["ubu"], float) / D
     idx, lb, ub = _finite(spec["lbx"], spec["ubx"])
     if len(idx):
         cons.idxbx, cons.lbx, cons.ubx = idx, lb, ub
     idx, lb, ub = _finite(spec["lbx_N"], spec["ubx_N"])
+    # a_j,N = g_j J_j ≤ g_j δ_j: a bound on the terminal state, set per solve with the lower bound −g_j δ_j
+    # (never active: J_j ≥ 0). A bound of ±1e10 there stalls HPIPM.
+    idx = np.concatenate([idx, nx + np.arange(len(bounded))]).astype(int)
+    lb = np.concatenate([lb, np.full(len(bounded), -INF)])
+    ub = np.concatenate([ub, np.full(len(bounded), INF)])
     if len(idx):
         cons.idxbx_e, cons.lbx_e, cons.ubx_e = idx, lb, ub
-    if bounded:
-        model.con_h_expr_e = ca.vertcat(*[a[k] + terminal_terms[j] for k, j in enumerate(bounded)])
-        cons.lh_e = np.full(len(bounded), -INF)
-        cons.uh_e = np.full(len(bounded), INF)  # δ_j, set per solve
 
     so = ocp.solver_options
     so.tf = float(N)  # acados scales stage costs by tf/N: 1
@@ -130,6 +147,7 @@ def build_ocp(spec: dict):
     if opts["qp_solver"] == "PARTIAL_CONDENSING_HPIPM":
         so.qp_solver_cond_N = opts["cond_N"] or N
     so.hpipm_mode = opts["hpipm_mode"]
+    so.qp_solver_ric_alg = opts["qp_ric_alg"]
     so.qp_solver_iter_max = opts["qp_max_iter"]
     so.qp_solver_warm_start = opts["qp_warm_start"]
     so.nlp_solver_max_iter = opts["max_iter"]
@@ -181,14 +199,11 @@ def main(spec_path: str, out_dir: str) -> None:
     proc = subprocess.run([make, f"CC={cc}", "ocp_shared_lib"], **run)
     if proc.returncode != 0:
         raise SystemExit(f"make failed: {(proc.stderr or proc.stdout).strip().splitlines()[-1:]}")
-    from solvers.acados.shim import SHIM_C
-
-    name = spec["name"]
-    (code / "mompc_shim.c").write_text(SHIM_C.replace("MODEL", name).replace("MACRO", name.upper()))
+    shim = out / "mompc_shim.c"  # written by the caller (solvers/acados/shim.py)
     objects = sorted(str(p) for p in code.rglob("*.o"))
     inc = os.path.join(os.environ["ACADOS_SOURCE_DIR"], "include")
     lib = os.path.join(os.environ["ACADOS_SOURCE_DIR"], "lib")
-    cmd = [cc, "-O2", "-fPIC", "-shared", "-o", str(out / "libmompc_acados.so"), str(code / "mompc_shim.c"), *objects,
+    cmd = [cc, "-O2", "-fPIC", "-shared", "-o", str(out / "libmompc_acados.so"), str(shim), *objects,
            f"-I{code}", f"-I{inc}", f"-I{inc}/acados", f"-I{inc}/blasfeo/include", f"-I{inc}/hpipm/include",
            f"-L{lib}", "-lacados", "-lhpipm", "-lblasfeo"]
     if spec["options"]["qp_solver"] == "FULL_CONDENSING_QPOASES":

@@ -8,7 +8,7 @@ generated model's name, ``MACRO`` by its upper-case form (the header's macros). 
 """
 
 STAT_FIELDS = ("status", "sqp_iter", "time_tot", "time_lin", "time_qp", "time_qp_solver_call", "time_reg",
-               "res_stat", "res_eq", "res_ineq", "res_comp", "qp_iter", "wall", "calls")
+               "res_stat", "res_eq", "res_ineq", "res_comp", "wall", "calls")
 
 SHIM_C = r"""
 #include <stdlib.h>
@@ -74,21 +74,42 @@ void mompc_free(void *handle) {
     free(h);
 }
 
-/* One solve. x (N+1)*nx, u N*nu, pi N*nx, lam sum(nlam): the start (and, on return, the
-   solution); par (N+1)*np; uh_e the upper bounds of the terminal nonlinear constraints.
-   time_limit > 0: one SQP iteration per acados call, stopping once past the limit
-   (returns 100 = timeout). stats: see STAT_FIELDS. */
-int mompc_solve(void *handle, const double *x0, const double *par, double *x, double *u, double *pi, double *lam,
-                int warm_duals, const double *uh_e, int nh_e, double time_limit, double *stats) {
+/* The buffers of every solve, bound once: x (N+1)*nx, u N*nu, pi N*nx, lam sum(nlam) hold the
+   start and, after a solve, the solution; x0 (nx), par (N+1)*np; lbx_e, ubx_e (nbx_e entries;
+   nbx_e = 0: left as built) the bounds on z_N and the accumulators; stats: see STAT_FIELDS. */
+typedef struct {
+    const double *x0, *par, *lbx_e, *ubx_e;
+    double *x, *u, *pi, *lam, *stats;
+    int nbx_e;
+} mompc_buffers;
+
+void *mompc_bind(void *handle, const double *x0, const double *par, double *x, double *u, double *pi, double *lam,
+                 const double *lbx_e, const double *ubx_e, int nbx_e, double *stats) {
+    mompc_buffers *b = calloc(1, sizeof(mompc_buffers));
+    (void) handle;
+    b->x0 = x0; b->par = par; b->x = x; b->u = u; b->pi = pi; b->lam = lam;
+    b->lbx_e = lbx_e; b->ubx_e = ubx_e; b->nbx_e = nbx_e; b->stats = stats;
+    return b;
+}
+
+void mompc_unbind(void *buffers) { free(buffers); }
+
+/* One solve from the bound buffers. time_limit > 0: one SQP iteration per acados call, stopping
+   once past the limit (status 100: timeout). Returns acados' status. */
+int mompc_run(void *handle, void *buffers, double time_limit) {
     mompc_handle *h = handle;
+    mompc_buffers *b = buffers;
     double t0 = mompc_now();
     int N = h->N, nx = h->nx, nu = h->nu, np = h->np;
-    ocp_nlp_constraints_model_set(h->config, h->dims, h->in, 0, "lbx", (void *) x0);
-    ocp_nlp_constraints_model_set(h->config, h->dims, h->in, 0, "ubx", (void *) x0);
-    if (nh_e > 0)
-        ocp_nlp_constraints_model_set(h->config, h->dims, h->in, N, "uh", (void *) uh_e);
+    double *x = b->x, *u = b->u, *pi = b->pi, *lam = b->lam, *stats = b->stats;
+    ocp_nlp_constraints_model_set(h->config, h->dims, h->in, 0, "lbx", (void *) b->x0);
+    ocp_nlp_constraints_model_set(h->config, h->dims, h->in, 0, "ubx", (void *) b->x0);
+    if (b->nbx_e > 0) {
+        ocp_nlp_constraints_model_set(h->config, h->dims, h->in, N, "lbx", (void *) b->lbx_e);
+        ocp_nlp_constraints_model_set(h->config, h->dims, h->in, N, "ubx", (void *) b->ubx_e);
+    }
     for (int k = 0; k <= N; k++) {
-        MODEL_acados_update_params(h->cap, k, (double *) par + k * np, np);
+        MODEL_acados_update_params(h->cap, k, (double *) b->par + k * np, np);
         ocp_nlp_out_set(h->config, h->dims, h->out, k, "x", x + k * nx);
         if (k < N) ocp_nlp_out_set(h->config, h->dims, h->out, k, "u", u + k * nu);
     }
@@ -98,8 +119,7 @@ int mompc_solve(void *handle, const double *x0, const double *par, double *x, do
         ocp_nlp_out_set(h->config, h->dims, h->out, k, "lam", l);
         l += h->nlam[k];
     }
-    (void) warm_duals;  /* the caller passes zeros for a cold start */
-    int status, iters = 0, calls = 0, qp_iter = 0, it;
+    int status, iters = 0, calls = 0, it;
     double tot = 0, lin = 0, qp = 0, qpc = 0, reg = 0, v;
     int chunked = time_limit > 0 && !h->rti;
     if (chunked) {
@@ -141,9 +161,8 @@ int mompc_solve(void *handle, const double *x0, const double *par, double *x, do
         ocp_nlp_get(h->config, h->solver, "res_ineq", &stats[9]);
         ocp_nlp_get(h->config, h->solver, "res_comp", &stats[10]);
     }
-    stats[11] = qp_iter;
-    stats[12] = mompc_now() - t0;
-    stats[13] = calls;
+    stats[11] = mompc_now() - t0;
+    stats[12] = calls;
     return status;
 }
 """

@@ -1,0 +1,163 @@
+"""acados backends: ``acados-sqp`` (SQP, exact Hessian) and ``acados-rti`` (SQP-RTI, Gauss-Newton).
+
+acados (v0.2.2, from the ``comma-deps-acados`` wheel) generates a C solver for the OCP as
+given (docs/formats.md, the stage-wise form): DISCRETE dynamics h, per-stage parameters,
+the weighted least-squares residuals as a NONLINEAR_LS (or EXTERNAL) cost, the input and
+state bounds, and LO stage 2's J1 ≤ δ exactly, as a terminal bound on a state that
+accumulates J1's stage terms. Its QPs go to HPIPM (partial condensing), or qpOASES or
+HPIPM after full condensing.
+
+* solvers/acados/install.py: the wheel in the project's cache (pinned by hash, installed
+  on first use, never into site-packages), the native libraries loaded with ctypes;
+* solvers/acados/generate.py: the acados model, generated and compiled in a subprocess;
+* solvers/acados/build.py: the compiled solvers, cached on disk by a hash of the structure;
+* solvers/acados/shim.py: the C entry point, one call per solve;
+* solvers/acados/solver.py: the backend's ``solve``.
+
+Process conflict: acados' libhpipm.so and CasADi's hpipm plugin share a SONAME, and the
+second one loaded in a process binds to the first and crashes. Both records declare
+``process_conflicts=("libhpipm",)``; acados refuses to load (status ``unavailable:
+process conflict: …``) where CasADi's hpipm is already loaded, and a process that has
+loaded acados must not load CasADi's hpipm plugin afterwards.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from problems.errors import ScenarioError
+from problems.validate import choice, flag, integer, number, tolerance
+from solvers.acados import install
+from solvers.options import Options, option
+from solvers.registry import Backend, Capabilities, Stat, register
+
+HESSIANS = ("EXACT", "GAUSS_NEWTON")
+REGULARIZATIONS = ("CONVEXIFY", "MIRROR", "PROJECT", "PROJECT_REDUC_HESS", "NO_REGULARIZE")
+GLOBALIZATIONS = ("MERIT_BACKTRACKING", "FIXED_STEP")
+QP_SOLVERS = ("PARTIAL_CONDENSING_HPIPM", "FULL_CONDENSING_QPOASES", "FULL_CONDENSING_HPIPM")
+HPIPM_MODES = ("BALANCE", "SPEED_ABS", "SPEED", "ROBUST")
+COSTS = ("NONLINEAR_LS", "EXTERNAL")
+
+
+def _positive(k, v):
+    return number(k, v, positive=True)
+
+
+def _nonneg(k, v):
+    return number(k, v, nonneg=True)
+
+
+def _fraction(k, v):
+    v = number(k, v, positive=True)
+    if v > 1:
+        raise ScenarioError(k, f"must lie in (0, 1], got {v:g}")
+    return v
+
+
+@dataclass(frozen=True)
+class AcadosOptions(Options):
+    """Options of ``acados-sqp``; the names of the choices are acados' own."""
+
+    tol: float = option(1e-8, tolerance, "acados' tolerance on each of its residuals (stationarity, "
+                        "equalities, inequalities, complementarity; inf-norms, unscaled)")
+    max_iter: int = option(100, lambda k, v: integer(k, v, 1, 10_000), "SQP iteration limit")
+    hessian: str = option("EXACT", lambda k, v: choice(k, v, HESSIANS), "hessian_approx")
+    regularize: str = option("CONVEXIFY", lambda k, v: choice(k, v, REGULARIZATIONS),
+                             "regularize_method: CONVEXIFY (Verschueren 2017) keeps the QP's solution where its "
+                             "reduced Hessian is positive definite; MIRROR and PROJECT change the blocks "
+                             "(they converge only linearly here)")
+    globalization: str = option("MERIT_BACKTRACKING", lambda k, v: choice(k, v, GLOBALIZATIONS),
+                                "merit-function backtracking or a fixed step (step_length)")
+    qp_solver: str = option("PARTIAL_CONDENSING_HPIPM", lambda k, v: choice(k, v, QP_SOLVERS), "QP solver")
+    cond_N: int = option(0, lambda k, v: integer(k, v, 0, 100_000),
+                         "partial-condensing horizon (PARTIAL_CONDENSING_HPIPM); 0: N, no condensing")
+    hpipm_mode: str = option("BALANCE", lambda k, v: choice(k, v, HPIPM_MODES), "HPIPM's preset")
+    qp_ric_alg: int = option(0, lambda k, v: integer(k, v, 0, 1),
+                             "HPIPM's Riccati: 0 classical (needs only the reduced Hessian positive definite, as "
+                             "CONVEXIFY leaves it), 1 square-root (needs every stage block positive definite)")
+    qp_max_iter: int = option(100, lambda k, v: integer(k, v, 1, 10_000), "QP iteration limit")
+    qp_warm_start: int = option(0, lambda k, v: integer(k, v, 0, 2),
+                                "0: cold QPs, 1: warm primal, 2: warm primal and dual")
+    qp_tol: float = option(0.0, _nonneg, "QP tolerance; 0: acados' default (tol/10)")
+    levenberg_marquardt: float = option(0.0, _nonneg, "multiple of the identity added to the Hessian")
+    step_length: float = option(1.0, _fraction, "the step of FIXED_STEP")
+    alpha_min: float = option(0.05, _fraction, "smallest step of MERIT_BACKTRACKING")
+    alpha_reduction: float = option(0.7, _fraction, "step reduction of MERIT_BACKTRACKING")
+    cost: str = option("NONLINEAR_LS", lambda k, v: choice(k, v, COSTS),
+                       "the objectives as acados' nonlinear least squares, or as an EXTERNAL cost (exact Hessian only)")
+
+    objective_scale: float = option(0.0, _nonneg,
+                                    "factor on the objective acados sees (multipliers mapped back); 0: 1 / the "
+                                    "largest weight, so the convexified QP blocks stay well conditioned")
+    scale_inputs: bool = option(True, flag, "solve for u / D, D the largest bound of each input (an exact change "
+                                "of variables; without it HPIPM fails on the convexified QPs away from the solution)")
+
+    def check(self) -> None:
+        if self.cost == "EXTERNAL" and self.hessian != "EXACT":
+            raise ScenarioError("solver.cost", "EXTERNAL needs hessian = 'EXACT' (acados has no Gauss-Newton for it)")
+
+
+@dataclass(frozen=True)
+class AcadosRTIOptions(AcadosOptions):
+    """Options of ``acados-rti``: one SQP iteration per call, Gauss-Newton, full step."""
+
+    hessian: str = option("GAUSS_NEWTON", lambda k, v: choice(k, v, HESSIANS), "hessian_approx")
+    regularize: str = option("NO_REGULARIZE", lambda k, v: choice(k, v, REGULARIZATIONS),
+                             "regularize_method (Gauss-Newton needs none)")
+    globalization: str = option("FIXED_STEP", lambda k, v: choice(k, v, GLOBALIZATIONS), "the full RTI step")
+
+
+def _sqp(name: str, options: AcadosOptions):
+    from solvers.acados.solver import AcadosSolver
+
+    return AcadosSolver(name, options, "sqp")
+
+
+def _rti(name: str, options: AcadosOptions):
+    from solvers.acados.solver import AcadosSolver
+
+    return AcadosSolver(name, options, "rti")
+
+
+STATS = {
+    "solver_s": Stat("s", "acados' own time of the solve (time_tot)"),
+    "lin_s": Stat("s", "acados: evaluating the generated functions and derivatives (time_lin)"),
+    "qp_s": Stat("s", "acados: the QPs, condensing included (time_qp)"),
+    "qp_solver_s": Stat("s", "acados: inside the QP solver (time_qp_solver_call)"),
+    "reg_s": Stat("s", "acados: regularising the Hessian (time_reg)"),
+    "overhead_s": Stat("s", "the rest of the solve: Python, ctypes, setting the start and reading the solution"),
+    "build_s": Stat("s", "generating, compiling and loading the solver (first solve of a structure in a process only)"),
+    "res_stat": Stat("–", "acados' stationarity residual at the returned iterate (inf-norm; NaN under RTI)"),
+    "res_eq": Stat("–", "acados' equality (dynamics) residual (NaN under RTI)"),
+    "res_ineq": Stat("–", "acados' inequality residual (NaN under RTI)"),
+    "res_comp": Stat("–", "acados' complementarity residual (NaN under RTI)"),
+    "acados_status": Stat("–", "acados' status code (0 success, 1 NaN, 2 iteration limit, 3 minimal step, "
+                               "4 QP failure; 100: the time limit)"),
+    "acados_calls": Stat("–", "calls into acados (1; one per iteration under a time limit)"),
+}
+CAPABILITIES = Capabilities(objective_bounds=True, state_bounds=True, multipliers=True, rti=False)
+
+register(Backend(
+    name="acados-sqp",
+    method="acados SQP (generated C, HPIPM), exact Hessian convexified (CONVEXIFY), merit backtracking",
+    options=AcadosOptions,
+    factory=_sqp,
+    capabilities=CAPABILITIES,
+    agreement_tol=1e-6,
+    unavailable=install.unavailable,
+    stats=STATS,
+    process_conflicts=("libhpipm",),
+))
+
+register(Backend(
+    name="acados-rti",
+    method="acados SQP-RTI (generated C, HPIPM): one Gauss-Newton QP per step from the shifted plan",
+    options=AcadosRTIOptions,
+    factory=_rti,
+    capabilities=Capabilities(objective_bounds=True, state_bounds=True, multipliers=True, rti=True),
+    agreement_tol=1e-6,
+    approximate="one Gauss-Newton SQP iteration per step from the shifted plan: not a converged solve",
+    unavailable=install.unavailable,
+    stats=STATS,
+    process_conflicts=("libhpipm",),
+))

@@ -1,0 +1,336 @@
+"""The acados solver: a generated SQP or SQP-RTI solver per problem structure, one C call per solve.
+
+For each OCP, set of bounded objectives and compiled options, the solver library comes
+from the on-disk cache (solvers/acados/build.py; built on a miss) and is loaded once per
+process (:class:`_Native`, kept by ``per_ocp``). Its buffers are bound to the C shim once
+(solvers/acados/shim.py); a solve writes x̂, the stage parameters, the starting point, its
+multipliers and δ into them, makes one call, and reads the solution back from them.
+
+Scaling (exact changes of variables, undone on the way out): the model's input is u / D
+(D: the largest bound of each input, solvers/acados/build.py), and acados minimises σ f
+with σ = ``objective_scale`` (by default AUTO_SCALE / the largest weight): acados'
+CONVEXIFY adds δ = 1e-4 and projects onto eigenvalues ≥ 1e-4 in absolute terms, and with
+weights from 1e-3 to 1e5 its convexified stage blocks are so ill-conditioned that HPIPM
+returns NaN away from the solution. Its multipliers are σ times ours.
+
+Multipliers, in the SolveResult conventions (those of the IPOPT backend: L = f + λᵀ g with
+g = z_{k+1} − F(z_k, u_k), bound multipliers > 0 at the upper bound): acados' π_k belongs
+to L = σ f + π_kᵀ (F − x_{k+1}), so ``lam_dyn[k+1] = −π_k / σ``; its ``lam`` holds
+[lbu, lbx, ubu, ubx] per stage, all ≥ 0, so ``lam_u = (λ_ubu − λ_lbu) / (σ D)``, ``lam_z``
+likewise on the bounded components, ``lam_dyn[0] = (λ_ubx0 − λ_lbx0) / σ`` on stage 0 (the
+initial condition is a bound there), and ν_j = λ_ubx,N − λ_lbx,N of the accumulator
+a_j,N = σ J_j ≤ σ δ_j (σ ν_j in acados' σ f, over σ: ν_j itself).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from problems.ocp import OCP, Guess, Scalarization
+from solvers.acados import build, install
+from solvers.acados.shim import STAT_FIELDS
+from solvers.compiled import compile_function, per_ocp
+from solvers.result import SolveResult
+
+STATUS = {0: "success", 1: "nan_detected", 2: "max_iter", 3: "min_step", 4: "qp_failure", 5: "ready",
+          100: "timeout"}
+AUTO_SCALE = 100.0  # objective_scale = 0: σ = AUTO_SCALE / the largest weight (10 … 1000 all converge here)
+_S = {name: i for i, name in enumerate(STAT_FIELDS)}
+# Options compiled into the generated solver (a change means another build); the rest are read per solve.
+COMPILED = ("hessian", "regularize", "globalization", "qp_solver", "cond_N", "hpipm_mode", "qp_ric_alg",
+            "qp_max_iter", "qp_warm_start", "max_iter", "tol", "qp_tol", "levenberg_marquardt", "step_length",
+            "alpha_min", "alpha_reduction", "cost", "scale_inputs")
+INF = 1e10
+
+
+@dataclass
+class _Failed:
+    """A structure whose solver could not be built or loaded: every solve returns this status."""
+
+    status: str
+
+
+class _Terms:
+    """J_i (no,) and the cumulative stage terms of each J_i (no, N+1) at (Z, U, P), through buffers.
+
+    Inputs are the row-per-stage arrays as they are (their C order is CasADi's column-major
+    layout of the columns-per-stage matrices); compiled to C (on-disk cache) where it can be.
+    """
+
+    def __init__(self, ocp: OCP) -> None:
+        N, nx, nu, npar = ocp.N, ocp.nx, ocp.nu, ocp.np_stage
+        Z, U, P = ca.SX.sym("Z", nx, N + 1), ca.SX.sym("U", nu, N), ca.SX.sym("P", npar, N + 1)
+        rows = []
+        for o in ocp.objectives:
+            acc, row = 0, [ca.SX(0)]
+            for k in range(N):
+                r = o.stage_residual(Z[:, k], U[:, k], P[:, k])
+                acc = acc + ca.dot(o.stage_weight[k] * r, r)
+                row.append(acc)
+            rows.append(ca.horzcat(*row))
+        J = ca.vertcat(*ocp.objective_expressions(Z, U, P))
+        fun = ca.Function("acados_terms", [Z, U, P], [J, ca.densify(ca.vertcat(*rows))])
+        self.function = compile_function(fun) or fun
+        self.Z, self.U, self.P = np.zeros((N + 1, nx)), np.zeros((N, nu)), np.zeros((N + 1, npar))
+        self.J, self.cum = np.zeros(len(ocp.objectives)), np.zeros((N + 1, len(ocp.objectives)))
+        self._buffer, self._eval = self.function.buffer()
+        for i, a in enumerate((self.Z, self.U, self.P)):
+            self._buffer.set_arg(i, memoryview(a))
+        self._buffer.set_res(0, memoryview(self.J))
+        self._buffer.set_res(1, memoryview(self.cum))  # column-major (no, N+1): rows per stage here
+
+    def __call__(self) -> None:
+        self._eval()
+
+
+class _Native:
+    """One generated solver loaded in this process, with its bound buffers and index maps."""
+
+    def __init__(self, library: Path, spec: dict, ocp: OCP, mode: str) -> None:
+        self.library = ctypes.CDLL(str(library), mode=ctypes.RTLD_LOCAL)
+        N, nx, nu, npar = ocp.N, ocp.nx, ocp.nu, ocp.np_stage
+        self.bounded = tuple(spec["bounded"])
+        nb = len(self.bounded)
+        self.N, self.nx, self.nu, self.nxa, self.nb = N, nx, nu, nx + nb, nb
+        dims = np.zeros(6 + N + 1, dtype=np.int32)
+        dims[4] = spec["options"]["max_iter"]
+        dims[5] = mode == "rti"
+        lib = self.library
+        lib.mompc_create.restype = ctypes.c_void_p
+        lib.mompc_create.argtypes = [ctypes.c_void_p]
+        lib.mompc_free.argtypes = [ctypes.c_void_p]
+        lib.mompc_bind.restype = ctypes.c_void_p
+        lib.mompc_bind.argtypes = [ctypes.c_void_p] * 9 + [ctypes.c_int, ctypes.c_void_p]
+        lib.mompc_unbind.argtypes = [ctypes.c_void_p]
+        lib.mompc_run.restype = ctypes.c_int
+        lib.mompc_run.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double]
+        self._free, self._unbind = lib.mompc_free, lib.mompc_unbind
+        self.handle = lib.mompc_create(dims.ctypes.data)
+        self.buffers = None
+        if not self.handle:
+            raise RuntimeError("acados could not create the solver")
+        nlam = dims[6:].astype(int)
+        no = len(ocp.objectives)
+        nr = [o.stage_weight.shape[1] for o in ocp.objectives]
+        nrN = [len(o.terminal_weight) for o in ocp.objectives]
+        self.npa = int(dims[3])
+        if self.npa != npar + no + sum(nr) + sum(nrN) + (nb + 1 + npar if nb else 0) or int(dims[1]) != self.nxa:
+            raise RuntimeError("the generated solver's dimensions differ from the problem's")
+        self.np_stage, self.no = npar, no
+        self.D = np.asarray(spec["u_scale"], dtype=float)  # the model's input is u / D
+        weights = [w for o in ocp.objectives for w in (np.ravel(o.stage_weight), np.ravel(o.terminal_weight))]
+        self.auto_scale = AUTO_SCALE / max(1.0, max(float(np.max(np.abs(w))) for w in weights if w.size))
+        # Buffers: rows per stage, C order (what the shim reads and writes).
+        self.x0 = np.zeros(self.nxa)
+        self.par = np.zeros((N + 1, self.npa))
+        self.x = np.zeros((N + 1, self.nxa))
+        self.u = np.zeros((N, nu))
+        self.pi = np.zeros((N, self.nxa))
+        self.lam = np.zeros(int(nlam.sum()))
+        self.stats = np.zeros(len(STAT_FIELDS))
+        col = npar + no  # the weights are parameters: written once
+        for i, o in enumerate(ocp.objectives):
+            self.par[:N, col : col + nr[i]] = o.stage_weight
+            col += nr[i]
+        for i, o in enumerate(ocp.objectives):
+            self.par[:, col : col + nrN[i]] = o.terminal_weight
+            col += nrN[i]
+        self.col_c = npar
+        if nb:  # bounded: (g, e, p_next) close the parameter vector
+            self.col_g = col
+            self.par[N - 1, col + nb] = 1.0  # e_k: the terminal term joins the accumulator on stage N−1
+        lbN, ubN = ocp.terminal_bounds
+        idx_x = np.nonzero(np.isfinite(ocp.lbx) | np.isfinite(ocp.ubx))[0]
+        idx_N = np.nonzero(np.isfinite(lbN) | np.isfinite(ubN))[0]
+        # Stage N's bounds: z_N's finite ones, then the accumulators' (set per solve).
+        self.lbN = np.concatenate([np.where(np.isfinite(lbN[idx_N]), lbN[idx_N], -INF), np.zeros(nb)])
+        self.ubN = np.concatenate([np.where(np.isfinite(ubN[idx_N]), ubN[idx_N], INF), np.zeros(nb)])
+        # The signed multipliers m = (lam_u (N·nu), lam_dyn[0] (nx), lam_z on the bounded entries, ν) sit in
+        # lam at `up` (m > 0) and `lo` (m < 0): stage k holds [lbu, lbx, ubu, ubx] (lbx: its bounded states).
+        offsets = np.concatenate([[0], np.cumsum(nlam)])
+        up, lo, self.z_rows, self.z_cols = [], [], [], []
+        for k in range(N):
+            o, nbx = offsets[k], (self.nxa if k == 0 else len(idx_x))
+            half = nu + nbx
+            if 2 * half != nlam[k]:
+                raise RuntimeError(f"unexpected multiplier layout on stage {k}")
+            up += list(o + half + np.arange(nu))
+            lo += list(o + np.arange(nu))
+        o = offsets[0]
+        up += list(o + 2 * nu + self.nxa + np.arange(nx))  # stage 0: [lbu, lbx0 (nxa), ubu, ubx0]
+        lo += list(o + nu + np.arange(nx))
+        for k in range(1, N):
+            for j, i in enumerate(idx_x):
+                half = nu + len(idx_x)
+                self.z_rows.append(k)
+                self.z_cols.append(i)
+                up.append(offsets[k] + half + nu + j)
+                lo.append(offsets[k] + nu + j)
+        half = len(idx_N) + nb
+        if 2 * half != nlam[N]:
+            raise RuntimeError("unexpected multiplier layout on stage N")
+        for j, i in enumerate(idx_N):
+            self.z_rows.append(N)
+            self.z_cols.append(i)
+            up.append(offsets[N] + half + j)
+            lo.append(offsets[N] + j)
+        up += list(offsets[N] + half + len(idx_N) + np.arange(nb))
+        lo += list(offsets[N] + len(idx_N) + np.arange(nb))
+        self.up, self.lo = np.array(up, dtype=np.intp), np.array(lo, dtype=np.intp)
+        self.z_rows, self.z_cols = np.array(self.z_rows, dtype=np.intp), np.array(self.z_cols, dtype=np.intp)
+        self.nz = len(self.z_rows)
+        self.m_scale = np.concatenate([np.tile(self.D, N), np.ones(nx + self.nz + nb)])  # acados' m / σ: ours × this
+        self.buffers = lib.mompc_bind(self.handle, self.x0.ctypes.data, self.par.ctypes.data, self.x.ctypes.data,
+                                      self.u.ctypes.data, self.pi.ctypes.data, self.lam.ctypes.data,
+                                      self.lbN.ctypes.data, self.ubN.ctypes.data, len(self.ubN) if nb else 0,
+                                      self.stats.ctypes.data)
+        self.run = lib.mompc_run
+
+    def __del__(self) -> None:
+        buffers, self.buffers = getattr(self, "buffers", None), None
+        if buffers:
+            self._unbind(buffers)
+        handle, self.handle = getattr(self, "handle", None), None
+        if handle:
+            self._free(handle)
+
+
+class _Entry:
+    """What a solver keeps per (OCP, bounded objectives): the native solver, the objective terms."""
+
+    def __init__(self) -> None:
+        self.native: _Native | _Failed | None = None
+        self.terms: _Terms | None = None
+        self.reported = False
+
+
+class AcadosSolver:
+    """acados' SQP (``mode = "sqp"``) or SQP-RTI (``"rti"``) on the OCP as given."""
+
+    def __init__(self, name: str, options, mode: str) -> None:
+        self.name = name
+        self.mode = mode
+        self.options = options.as_dict()
+        self.time_limit = float(self.options.get("time_limit", 0.0))
+        self.objective_scale = float(self.options["objective_scale"])
+        self._compiled = {k: self.options[k] for k in COMPILED}
+        self._compiled["mode"] = mode
+        self._key = ("acados", mode, tuple(sorted(self._compiled.items())))
+
+    # -- construction ---------------------------------------------------------------
+    def _entry(self, ocp: OCP, bounded: tuple[int, ...]) -> tuple[_Entry, float | None]:
+        entry = per_ocp(ocp, (self._key, bounded), _Entry)
+        if entry.native is not None:
+            return entry, None
+        started = time.perf_counter()
+        entry.native = self._load(ocp, bounded)
+        if not isinstance(entry.native, _Failed):
+            entry.terms = per_ocp(ocp, "acados-terms", lambda: _Terms(ocp))
+        return entry, time.perf_counter() - started  # build_s: reported by the first solve only
+
+    def _load(self, ocp: OCP, bounded: tuple[int, ...]) -> _Native | _Failed:
+        try:
+            install.load()
+            library, spec, _ = build.solver_library(ocp, bounded, self._compiled)
+            return _Native(library, spec, ocp, self.mode)
+        except install.AcadosUnavailable as exc:
+            return _Failed(f"unavailable: {exc}")
+        except (build.BuildError, OSError, RuntimeError) as exc:
+            return _Failed(f"error: {exc}".splitlines()[0])
+
+    # -- solve ----------------------------------------------------------------------
+    def solve(self, ocp: OCP, x0: np.ndarray, P: np.ndarray, scal: Scalarization, guess: Guess) -> SolveResult:
+        bounded = tuple(j for j, _ in scal.bounds)
+        entry, build_s = self._entry(ocp, bounded)
+        started = time.perf_counter()
+        n = entry.native
+        if isinstance(n, _Failed):
+            return SolveResult.failure(self.name, ocp, guess, n.status)
+        t = entry.terms
+        nx, N, nb = n.nx, n.N, n.nb
+        sigma = self.objective_scale or n.auto_scale  # acados minimises σ f
+        n.x0[:nx] = x0
+        par = n.par
+        par[:, : n.np_stage] = P
+        par[:, n.col_c : n.col_c + n.no] = scal.weights
+        par[:, n.col_c : n.col_c + n.no] *= sigma
+        x = n.x
+        x[:, :nx] = guess.Z
+        x[0, :nx] = x0
+        np.divide(guess.U, n.D, out=n.u)
+        if nb:
+            # The accumulators, their scale g = σ and their bounds in acados' units (then acados' ν is ours).
+            t.Z[:] = x[:, :nx]
+            t.U[:] = guess.U
+            t.P[:] = P
+            t()
+            x[:, nx:] = t.cum[:, bounded]
+            x[N, nx:] = t.J[list(bounded)]  # a_N holds the terminal term too
+            x[:, nx:] *= sigma
+            par[:, n.col_g : n.col_g + nb] = sigma
+            par[:N, n.npa - n.np_stage :] = P[1:]
+            deltas = [sigma * d for _, d in scal.bounds]
+            n.ubN[-nb:] = deltas
+            n.lbN[-nb:] = -np.abs(deltas)  # J_j ≥ −|δ_j|: never active (a far bound stalls HPIPM)
+        warm = guess.lam_dyn is not None
+        lam = n.lam
+        lam[:] = 0.0
+        if warm:
+            np.multiply(guess.lam_dyn[1:], -sigma, out=n.pi[:, :nx])
+            parts = [np.ravel(guess.lam_u), guess.lam_dyn[0]]
+            if n.nz:
+                parts.append(guess.lam_z[n.z_rows, n.z_cols])
+            if nb:
+                nu0 = guess.nu if guess.nu is not None and len(guess.nu) == nb else np.zeros(nb)
+                parts.append(np.asarray(nu0, dtype=float) / sigma)  # over σ here, times σ below
+                n.pi[:, nx:] = nu0  # the accumulators' dynamics multipliers are ν along the horizon
+            m = np.concatenate(parts)
+            m *= n.m_scale
+            m *= sigma
+            lam[n.up] = np.maximum(m, 0.0)
+            lam[n.lo] = np.maximum(-m, 0.0)
+        else:
+            n.pi[:] = 0.0
+        code = n.run(n.handle, n.buffers, self.time_limit)
+        # Read back.
+        s = n.stats
+        t.Z[:] = x[:, :nx]
+        np.multiply(n.u, n.D, out=t.U)
+        t.P[:] = P
+        t()
+        m = lam[n.up] - lam[n.lo]
+        m /= n.m_scale
+        m /= sigma
+        lam_dyn = np.empty((N + 1, nx))
+        lam_dyn[0] = m[N * n.nu : N * n.nu + nx]
+        np.divide(n.pi[:, :nx], -sigma, out=lam_dyn[1:])
+        lam_z = np.zeros((N + 1, nx))
+        if n.nz:
+            lam_z[n.z_rows, n.z_cols] = m[N * n.nu + nx : N * n.nu + nx + n.nz]
+        nu = m[len(m) - nb :] * sigma if nb else np.zeros(0)
+        finite = math.isfinite(t.J.sum())
+        if code == 0 and not finite:
+            code = 1
+        elapsed = time.perf_counter() - started
+        solver_s = float(s[2])
+        stats = {
+            "solver_s": solver_s, "lin_s": float(s[3]), "qp_s": float(s[4]), "qp_solver_s": float(s[5]),
+            "reg_s": float(s[6]), "overhead_s": elapsed - solver_s, "res_stat": float(s[7]),
+            "res_eq": float(s[8]), "res_ineq": float(s[9]), "res_comp": float(s[10]),
+            "acados_status": float(code), "acados_calls": float(s[12]),
+        }
+        if build_s is not None:
+            stats["build_s"] = build_s
+        J = t.J.copy()
+        return SolveResult(
+            self.name, STATUS.get(code, f"status {code}"), code == 0, t.Z.copy(), t.U.copy(), J,
+            float(np.dot(scal.weights, J)), int(s[1]) if self.mode == "sqp" else 1, elapsed,
+            lam_dyn, m[: N * n.nu].reshape(N, n.nu), lam_z, nu, stats,
+        )

@@ -1,0 +1,245 @@
+"""python-control's ``control.optimal.solve_ocp`` on the same discrete-time problem: single shooting, scipy.
+
+The plant is a ``control.NonlinearIOSystem`` in discrete time whose update is the OCP's h, the
+input the OCP's u. python-control calls the costs and constraints as f(x, u), without the
+time, while the OCP's stage data vary along the horizon (p_k, the stage weights W_i,k); so the
+system's state is x = (z, k, q_j…): the OCP's z, a stage clock k (k_0 = 0, k_{+1} = k + 1) from
+which the costs read p_k and W_i,k, and for LO stage 2 one accumulated cost per bounded
+objective (q_j,0 = 0, q_j,k+1 = q_j,k + ℓ_j(z_k, u_k, p_k)). The clock and q are exact
+additions: they change no trajectory and no cost.
+
+* **Costs**: ``integral_cost(x, u)`` = Σ_i c_i ℓ_i(z, u, p_k) with the weights of stage k,
+  ``terminal_cost(x, u)`` = Σ_i c_i V_i(z_N, p_N).
+* **Constraints**: the input box is python-control's ``input_range_constraint`` (a trajectory
+  constraint, at every time point); finite state bounds a trajectory ``NonlinearConstraint``
+  on z_1 … z_{N−1} (constant at k = 0 and k = N, where z_0 is fixed and the terminal set holds);
+  the terminal set a terminal constraint (equalities and inequalities apart); LO stage 2's
+  J_j ≤ δ_j the terminal ``NonlinearConstraint`` q_j,N + V_j(z_N, p_N) ≤ δ_j — exact.
+* **Solver**: ``scipy.optimize.minimize`` (SLSQP by default, or trust-constr) over the inputs at
+  the N + 1 time points (python-control's discrete-time shooting also takes an input at t_N,
+  which nothing depends on), every derivative by scipy's finite differences (python-control
+  passes none): this is what makes it slow.
+* **Warm start**: the guess's inputs (``initial_guess``); python-control has no multipliers to
+  start from. **Multipliers**: none of the dynamics or bounds (single shooting through scipy);
+  ν from SLSQP's ``multipliers`` of the J_j ≤ δ_j rows (the QP multipliers of its last iterate).
+* **time_limit**: checked in scipy's per-iteration ``callback``, which stops the solve
+  (status ``timeout``); one iteration can run past it.
+
+python-control warns when scipy fails and prints a summary unless told not to; both are off.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import time
+import warnings
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from problems.ocp import OCP, Guess, Scalarization
+from problems.validate import choice, integer, tolerance
+from solvers.compiled import Compiled, per_ocp
+from solvers.options import Options, option
+from solvers.registry import Backend, Capabilities, Stat, register
+from solvers.result import SolveResult
+
+
+@dataclass(frozen=True)
+class ControlOptimalOptions(Options):
+    method: str = option("SLSQP", lambda k, v: choice(k, v, ("SLSQP", "trust-constr")),
+                         "scipy.optimize.minimize method (trust-constr does not converge here within max_iter)")
+    ftol: float = option(1e-5, tolerance,
+                         "SLSQP's ftol: absolute, on the objective's change and its KKT measures "
+                         "(trust-constr: gtol and xtol); below ~1e-6 SLSQP ends in 'Positive directional "
+                         "derivative for linesearch' at the same point (finite-difference gradients)")
+    max_iter: int = option(500, lambda k, v: integer(k, v, 1, 100_000), "scipy's maxiter")
+
+
+@contextlib.contextmanager
+def _quiet():
+    """python-control's warnings off, any print to stderr (stdout carries the CLI's JSON)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with contextlib.redirect_stdout(sys.stderr):
+            yield
+
+
+class _Functions:
+    """Numeric stage functions of one OCP (no reference to it: per_ocp's values must not hold it)."""
+
+    def __init__(self, ocp: OCP) -> None:
+        nx, nu, n_p = ocp.nx, ocp.nu, ocp.np_stage
+        z, u, p = ca.SX.sym("z", nx), ca.SX.sym("u", nu), ca.SX.sym("p", n_p)
+        ws = [ca.SX.sym(f"w{i}", ob.stage_weight.shape[1]) for i, ob in enumerate(ocp.objectives)]
+        stage, term = [], []
+        for ob, w in zip(ocp.objectives, ws):
+            r = ob.stage_residual(z, u, p)
+            stage.append(ca.dot(w * r, r))
+            rN = ob.terminal_residual(z, p)
+            term.append(ca.dot(ca.DM(ob.terminal_weight) * rN, rN))
+        self.nobj = len(ocp.objectives)
+        # (z, u, p, w_1 … w_n) -> (h(z, u), ℓ_1 … ℓ_n);  (z, p) -> (V_1 … V_n)
+        self.step = Compiled("co_step", [z, u, p, *ws], [ocp.dynamics(z, u), ca.vertcat(*stage)])
+        self.terminal = Compiled("co_terminal", [z, p], [ca.vertcat(*term)])
+        self.weights = [np.asarray(ob.stage_weight, dtype=float) for ob in ocp.objectives]
+        self.N, self.nx, self.nu = ocp.N, nx, nu
+        self.lbu, self.ubu = np.asarray(ocp.lbu, float), np.asarray(ocp.ubu, float)
+        self.lbx, self.ubx = np.asarray(ocp.lbx, float), np.asarray(ocp.ubx, float)
+        self.lbN, self.ubN = (np.asarray(b, float) for b in ocp.terminal_bounds)
+        self.dt = getattr(ocp, "dt", None)  # the OCP carries no dt: h is already the sampled map
+
+
+class ControlOptimalSolver:
+    def __init__(self, name: str, options: ControlOptimalOptions) -> None:
+        self.name = name
+        self.options = options.as_dict()
+
+    def solve(self, ocp: OCP, x0: np.ndarray, P: np.ndarray, scal: Scalarization, guess: Guess) -> SolveResult:
+        with _quiet():
+            import control as ct
+            import control.optimal as opt
+            from scipy.optimize import NonlinearConstraint
+        f = per_ocp(ocp, "control-optimal", lambda: _Functions(ocp))
+        N, nx, nu, nobj = f.N, f.nx, f.nu, f.nobj
+        o = self.options
+        bounded = [j for j, _ in scal.bounds]
+        nq = len(bounded)
+        c = np.asarray(scal.weights, dtype=float)
+        P = np.asarray(P, dtype=float)
+        W = f.weights
+        ik = nx  # the clock's index in x
+
+        # The stage costs of the last rollout, by stage: python-control calls the costs on the states and
+        # inputs it has just simulated, so update() computes them once (checked against x and u).
+        last: dict[int, tuple] = {}
+
+        def step(x, u):
+            k = min(max(int(x[ik] + 0.5), 0), N - 1)
+            key = x.tobytes() + u.tobytes()
+            hit = last.get(k)
+            if hit is not None and hit[0] == key:
+                return k, hit[1], hit[2]
+            z_next, costs = f.step(x[:nx], u, P[k], *(w[k] for w in W))
+            last[k] = (key, z_next.ravel(), costs.ravel())
+            return k, last[k][1], last[k][2]
+
+        def update(t, x, u, params=None):
+            k, z_next, costs = step(x, u)
+            out = np.empty(nx + 1 + nq)
+            out[:nx] = z_next
+            out[ik] = x[ik] + 1.0
+            for m, j in enumerate(bounded):
+                out[nx + 1 + m] = x[nx + 1 + m] + costs[j]
+            return out
+
+        def integral_cost(x, u):
+            return float(c @ step(x, u)[2])
+
+        def terminal_cost(x, u):
+            return float(c @ f.terminal(x[:nx], P[N])[0].ravel())
+
+        dt = f.dt if f.dt else True
+        sys_ = ct.NonlinearIOSystem(update, None, inputs=nu, states=nx + 1 + nq, dt=dt, name="ocp")
+        timepts = np.arange(N + 1) * (1.0 if dt is True else float(dt))
+
+        trajectory, terminal_constraints = [], []
+        minimize_kwargs: dict = {}
+        trajectory.append(opt.input_range_constraint(sys_, f.lbu, f.ubu))
+        finite = np.isfinite(f.lbx) | np.isfinite(f.ubx)
+        if finite.any():
+            lo, hi = f.lbx[finite], f.ubx[finite]  # a value strictly inside, for the stages without the bound
+            mid = np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), np.where(np.isfinite(lo), lo + 1.0, hi - 1.0))
+
+            def state_bounds(x, u):  # z_1 … z_{N−1}; z_0 is fixed, z_N is the terminal set's
+                k = int(round(x[ik]))
+                return x[:nx][finite] if 1 <= k <= N - 1 else mid
+
+            trajectory.append(NonlinearConstraint(state_bounds, f.lbx[finite], f.ubx[finite]))
+        fin_N = np.isfinite(f.lbN) | np.isfinite(f.ubN)
+        eq_N = fin_N & (f.lbN == f.ubN)
+        ineq_N = fin_N & ~eq_N
+        if eq_N.any():
+            terminal_constraints.append(NonlinearConstraint(lambda x, u: x[:nx][eq_N], f.lbN[eq_N], f.ubN[eq_N]))
+        if ineq_N.any():
+            terminal_constraints.append(NonlinearConstraint(lambda x, u: x[:nx][ineq_N], f.lbN[ineq_N], f.ubN[ineq_N]))
+        if nq:  # J_j = q_j,N + V_j(z_N, p_N) ≤ δ_j, last (ν is read from the last multipliers)
+            def objective_bounds(x, u):
+                V = f.terminal(x[:nx], P[N])[0].ravel()
+                return np.array([x[nx + 1 + m] + V[j] for m, j in enumerate(bounded)])
+
+            terminal_constraints.append(NonlinearConstraint(objective_bounds, -np.inf, np.array([d for _, d in scal.bounds])))
+
+        options = {"maxiter": o["max_iter"]}
+        if o["method"] == "SLSQP":
+            options["ftol"] = o["ftol"]
+        else:
+            options.update(gtol=o["ftol"], xtol=o["ftol"])
+        started = time.perf_counter()
+        timed_out = [False]
+        if o["time_limit"] > 0:
+            def callback(*args):
+                if time.perf_counter() - started > o["time_limit"]:
+                    timed_out[0] = True
+                    raise StopIteration
+
+            minimize_kwargs["callback"] = callback
+
+        U0 = np.asarray(guess.U, dtype=float)
+        u_guess = np.vstack([U0, U0[-1:]]).T  # (nu, N+1): the input at t_N is free and unused
+        X0 = np.concatenate([np.asarray(x0, dtype=float), [0.0], np.zeros(nq)])
+        try:
+            with _quiet():
+                res = opt.solve_ocp(
+                    sys_, timepts, X0, integral_cost, trajectory_constraints=trajectory,
+                    terminal_cost=terminal_cost, terminal_constraints=terminal_constraints,
+                    initial_guess=u_guess, print_summary=False, minimize_method=o["method"],
+                    minimize_options=options, minimize_kwargs=minimize_kwargs)
+        except (ValueError, RuntimeError, np.linalg.LinAlgError) as exc:
+            return SolveResult.failure(self.name, ocp, guess, f"error: {exc}".splitlines()[0],
+                                       time.perf_counter() - started)
+        elapsed = time.perf_counter() - started
+        U = np.asarray(res.inputs, dtype=float).reshape(nu, N + 1)[:, :N].T.copy()
+        Z = ocp.rollout(x0, U)
+        J = ocp.evaluate(Z, U, P)
+        finite_ok = bool(np.all(np.isfinite(U)) and np.all(np.isfinite(J)))
+        if timed_out[0]:
+            status = "timeout"
+        else:
+            status = str(res.message)
+        nu_ = np.array([])
+        if nq and o["method"] == "SLSQP" and getattr(res, "multipliers", None) is not None:
+            nu_ = np.asarray(res.multipliers, dtype=float)[-nq:].copy()
+        stats = {
+            "cost_evaluations": float(res.problem.cost_evaluations),
+            "constraint_evaluations": float(res.problem.constraint_evaluations + res.problem.eqconst_evaluations),
+            "simulations": float(res.problem.system_simulations),
+        }
+        return SolveResult(
+            solver=self.name, status=status, success=bool(res.success) and finite_ok and not timed_out[0],
+            Z=Z, U=U, J=J, objective=float(np.dot(scal.weights, J)),
+            iterations=int(getattr(res, "nit", 0) or 0), solve_time_s=elapsed,
+            lam_dyn=np.zeros((N + 1, nx)), lam_u=np.zeros((N, nu)), lam_z=np.zeros((N + 1, nx)), nu=nu_,
+            stats=stats,
+        )
+
+
+STATS = {
+    "cost_evaluations": Stat("–", "python-control's cost function calls (finite differences included)"),
+    "constraint_evaluations": Stat("–", "python-control's constraint function calls (inequality and equality)"),
+    "simulations": Stat("–", "rollouts of the system (python-control's input_output_response)"),
+}
+
+register(Backend(
+    name="control-optimal",
+    method="python-control optimal.solve_ocp: single shooting, scipy SLSQP, finite-difference derivatives",
+    options=ControlOptimalOptions,
+    factory=ControlOptimalSolver,
+    capabilities=Capabilities(objective_bounds=True, state_bounds=True, multipliers=False, rti=False),
+    agreement_tol=1e-4,
+    requires=("control",),
+    stats=STATS,
+    compare_steps=10,
+))

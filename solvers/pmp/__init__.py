@@ -1,0 +1,140 @@
+"""Pontryagin (PMP) shooting backends: the barrier-Hamiltonian conditions (17) solved for U.
+
+For inputs U = col(u_0 … u_{N−1}) and z_0 = x̂ (17d), with the Hamiltonian
+
+    H_k = ℓ_k(z_k, u_k) + λ_{k+1}ᵀ h(z_k, u_k) − γ (b1(u_k) + b2(u_k)),
+    ℓ_k = Σ_i c_i r_iᵀ diag(W_i,k) r_i,   E = Σ_i c_i r_i,Nᵀ diag(W_i,N) r_i,N,
+    b1 = Σ_j log(u(j) − lbu(j)),  b2 = Σ_j log(ubu(j) − u(j))   (infinite bounds skipped),
+
+    states      z_{k+1} = h(z_k, u_k)                       (17a), h = ocp.dynamics
+    costates    λ_N = ∇E(z_N)                                (17c)
+                λ_k = ∇_z ℓ_k + (∂h/∂z)ᵀ λ_{k+1}             the exact discrete adjoint of h
+    stationarity H_ω,k = ∇_u ℓ_k + (∂h/∂u)ᵀ λ_{k+1} − γ ∇(b1 + b2) = 0      (17e)
+
+The paper prints the costate recursion (17b) in its Euler form λ_k = λ_{k+1} + H_ξᵀ Δt
+(h = z + Δt f); here it is the adjoint of whatever h the OCP uses, so that H_ω is
+exactly the gradient of the barrier objective Φ(U) = Σ c_i J_i(U) − γ Σ_k (b1 + b2)(u_k)
+of the single-shooting problem, its Jacobian is Φ's Hessian, and the solution is the
+NLP backends' solution up to the barrier bias (→ 0 with γ: O(γ) where a bound's multiplier
+is well away from 0, O(√γ) on a bound that is barely active, e.g. an input that hardly
+affects the cost).
+
+Methods (``PMPSolver(name, options, method=...)``; backends pmp-newton, pmp-cgmres):
+
+* ``newton``: Newton on the N·nu equations H_ω(U) = 0, exact Jacobian by AD, a
+  diagonal shift when the Jacobian is not positive definite, the fraction-to-boundary
+  rule (U stays strictly inside the bounds) and an Armijo backtracking line search on Φ.
+  From a cold start (a guess without costates) the barrier weight is decreased
+  geometrically, ``gamma_init``, ``gamma_init``·``gamma_factor``, … down to γ; a warm
+  start solves at γ directly. Converged: |H_ω| ≤ ``tol``·max(1, ‖∇f‖∞) (scaled with the
+  level) plus the barrier term's rounding error, or a Newton step below 1e-12 relative, or
+  a predicted decrease of Φ below 1e3·eps·|Φ|. (At an active bound the curvature γ/gap² is
+  ~1e10 and the Jacobian's condition ~1e13, so ‖H_ω‖∞ stalls at 1e-3 … 1 while U is
+  accurate to ~1e-11: stats["stationarity"] is dominated by those components.)
+* ``cgmres``: Ohtsuka's continuation/GMRES, one update per closed-loop step. The residual
+  is made to decay along the closed loop, F_t = (1 − ζΔt) F_{t−1} (dF/dt = −ζF sampled
+  at the period Δt): from the guess U_s (the controller's previous solution shifted by one
+  stage, guess.U) and the current data θ_t = (x̂, P, c), GMRES solves
+
+      F_U(U_s, θ_t) ΔU = −F(U_s, θ_t) + (1 − ζΔt) F_{t−1}        (F_{t−1} shifted alike)
+
+  with forward-difference products (F(U_s + h v) − F(U_s))/h for the model part of F_U
+  (the barrier part is diagonal and applied exactly), right-preconditioned by the
+  Jacobian's diagonal (the barrier's at U_s plus the model's, kept from the Newton
+  initialisation), then U = U_s + ΔU with each component shortened by the
+  fraction-to-boundary rule. Parameters (options): ``zeta_dt`` = ζΔt (dimensionless,
+  0 < ζΔt ≤ 1; default 1: the update is an inexact Newton step on the current data; the
+  solver does not know Δt), ``fd_step`` = h (default 1e-6, the length of the perturbation
+  in U), ``krylov_dim`` = k (default 15 GMRES iterations, fixed; with k = N·nu the update
+  is Newton's step). The whole update (k + 2 sweeps, GMRES, the outputs) is one CasADi
+  function compiled to C (``jit``, default true, when a compiler is at hand; the library is
+  cached on disk by the function's hash, solvers.compiled), see solvers.pmp.cgmres. The solver keeps F_{t−1} and the preconditioner between calls, per OCP.
+  On the first call (nothing kept, or a guess without costates: the controller's cold
+  start or a reset) it runs Newton to convergence. An update is one step by design:
+  ``success`` means a finite iterate strictly inside the bounds; the residual it leaves is
+  reported in stats["stationarity"].
+
+Objective bounds J_j ≤ δ_j (LO stage 2, (18b)) are handled by an augmented-Lagrangian
+outer loop: minimise Φ + Σ_j (max(0, ν_j + ρ(J_j − δ_j))² − ν_j²)/(2ρ) by Newton, then
+ν_j ← max(0, ν_j + ρ(J_j − δ_j)), until |max(J_j − δ_j, −ν_j/ρ)| ≤ ``al_tol``·max(1, |δ_j|);
+ρ starts at ``al_rho`` and grows ×10 whenever that violation falls by less than 4×.
+ν (≥ 0) is the multiplier of J_j ≤ δ_j in L = f + ν(J_j − δ_j), as in result.nu; the
+barrier biases it by O(γ) relative to the exactly constrained problem's. Both methods use
+Newton here (no continuation of the AL problem), warm-started at γ from a guess with costates.
+
+State bounds: the paper's PMP has input bounds only. An OCP with a finite state bound
+(lbx, ubx, or a terminal set; e.g. the path dynamics (39)) is not supported: the solve
+returns success=False with status "unsupported: state bounds".
+
+Result multipliers, in the IPOPT backend's convention (L = f + λ_gᵀ (z_{k+1} − h(z_k, u_k))
++ λ_0ᵀ(z_0 − x̂)): lam_dyn = −λ (row k = −λ_k, k = 0 … N); lam_u = the barrier-implied
+bound multipliers γ/(ubu − u) − γ/(u − lbu) (> 0 near the upper bound, < 0 near the
+lower); lam_z = 0. stats: "stationarity" = ‖H_ω‖∞ at the returned U (γ as solved),
+"gamma", and for C/GMRES "gmres_iterations" (k) and "gmres_residual" (‖b − F_U ΔU‖ reached).
+
+Modules: bounds (the input bounds and the barrier's terms), functions (the compiled sweeps),
+newton (Newton and the barrier homotopy), augmented (the AL loop), cgmres (the update),
+solver (the backend object). This module holds the backend records.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from problems.errors import ScenarioError
+from problems.validate import flag, integer, number, tolerance
+from solvers.options import Options, option
+from solvers.pmp.functions import Functions, Theta
+from solvers.pmp.solver import PMPSolver
+from solvers.registry import Backend, Capabilities, Stat, register
+
+__all__ = ["STATS", "Functions", "PMPOptions", "PMPSolver", "Theta"]
+
+
+def _unit_interval(key: str, value: Any) -> float:
+    value = number(key, value, positive=True)
+    if value > 1.0:
+        raise ScenarioError(key, f"must be in (0, 1], got {value:g}")
+    return value
+
+
+def _below_one(key: str, value: Any) -> float:
+    value = number(key, value, positive=True)
+    if value >= 1.0:
+        raise ScenarioError(key, f"must be in (0, 1), got {value:g}")
+    return value
+
+
+@dataclass(frozen=True)
+class PMPOptions(Options):
+    gamma: float = option(1e-4, lambda k, v: number(k, v, positive=True), "barrier weight γ, as in the paper")
+    tol: float = option(1e-8, tolerance, "‖H_ω‖∞ ≤ tol·max(1, ‖∇f‖∞) at the start")
+    max_iter: int = option(100, lambda k, v: integer(k, v, 1, 100_000), "Newton iterations per barrier level")
+    gamma_init: float = option(1.0, lambda k, v: number(k, v, positive=True), "first barrier level from a cold start")
+    gamma_factor: float = option(0.1, _below_one, "barrier level decrease, in (0, 1)")
+    zeta_dt: float = option(1.0, _unit_interval, "C/GMRES: ζΔt, in (0, 1]")
+    fd_step: float = option(1e-6, lambda k, v: number(k, v, positive=True), "C/GMRES: difference step h")
+    krylov_dim: int = option(15, lambda k, v: integer(k, v, 1, 1000), "C/GMRES: Krylov dimension")
+    jit: bool = option(True, flag, "C/GMRES: compile the update to C (the virtual machine without a compiler)")
+    al_rho: float = option(1e-2, lambda k, v: number(k, v, positive=True), "initial AL penalty ρ (×10 on slow progress)")
+    al_tol: float = option(1e-9, tolerance, "AL stopping tolerance on the objective bounds")
+    al_max_outer: int = option(100, lambda k, v: integer(k, v, 1, 100_000), "AL outer iterations")
+
+
+_PMP_CAPABILITIES = Capabilities(objective_bounds=True, state_bounds=False, multipliers=True, rti=False)
+_BARRIER = "solves the log-barrier approximation (17) with γ = 1e-4: objective O(γ) above the exact problem's"
+STATS = {"stationarity": Stat("-", "‖H_ω‖∞ at the returned U (γ as solved)"), "gamma": Stat("-", "barrier weight γ")}
+register(Backend(
+    name="pmp-newton", method="barrier PMP (17): exact discrete adjoint, Newton on H_ω = 0 with a line search",
+    options=PMPOptions, factory=lambda name, options: PMPSolver(name, options, "newton"),
+    capabilities=_PMP_CAPABILITIES, agreement_tol=1e-3, approximate=_BARRIER, stats=STATS,
+))
+register(Backend(
+    name="pmp-cgmres", method="C/GMRES (Ohtsuka) on the same equations: one continuation update per step",
+    options=PMPOptions, factory=lambda name, options: PMPSolver(name, options, "cgmres"),
+    capabilities=_PMP_CAPABILITIES, agreement_tol=1e-3,
+    approximate=_BARRIER + "; one continuation update per step, not converged",
+    stats={**STATS, "gmres_iterations": Stat("-", "Krylov dimension used (fixed)"),
+           "gmres_residual": Stat("-", "‖b − F_U ΔU‖ GMRES reached")},
+))

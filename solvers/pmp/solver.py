@@ -1,0 +1,135 @@
+"""The PMP backend object: checks, the per-OCP sweeps, Newton / AL / C/GMRES, the result."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from problems.errors import ScenarioError
+from problems.ocp import OCP, Guess, Scalarization
+from solvers.compiled import per_ocp
+from solvers.pmp.augmented import augmented_lagrangian
+from solvers.pmp.functions import Functions, Theta
+from solvers.pmp.newton import newton_homotopy
+from solvers.result import SolveResult
+
+if TYPE_CHECKING:
+    from solvers.pmp import PMPOptions
+
+
+def _unsupported(ocp: OCP) -> str | None:
+    """Why the PMP backends cannot solve this problem at all, or None."""
+    lbx, ubx = ocp.state_bounds()
+    if np.any(np.isfinite(lbx)) or np.any(np.isfinite(ubx)):
+        return "unsupported: state bounds"
+    if np.any(ocp.lbu >= ocp.ubu):
+        return "infeasible input bounds"
+    return None
+
+
+@dataclass
+class _Outcome:
+    """The returned iterate with its residual, states, costates and objectives."""
+
+    U: np.ndarray
+    F: np.ndarray
+    Phi: float
+    Z: np.ndarray
+    Lam: np.ndarray
+    J: np.ndarray
+    status: str
+    iterations: int
+    ok: bool
+    D: np.ndarray | None = None  # C/GMRES: the preconditioner's model curvature
+    stats: dict[str, float] = field(default_factory=dict)
+
+
+class PMPSolver:
+    """PMP shooting: Newton or C/GMRES on the stationarity conditions (17e)."""
+
+    def __init__(self, name: str, options: "PMPOptions", method: str = "newton") -> None:
+        if method not in ("newton", "cgmres"):
+            raise ScenarioError("solver", f"unknown PMP method {method!r} (known: newton, cgmres)")
+        self.method = method
+        self.name = name
+        self.options = options
+        # C/GMRES keeps (F_{t−1}, preconditioner diagonal) between calls: this solver's own state,
+        # kept per OCP under this token (the compiled sweeps are shared by equal options).
+        self._owner = object()
+
+    # -- construction ---------------------------------------------------------------
+    def _functions(self, ocp: OCP, bounded: tuple[int, ...]) -> Functions:
+        # Only C/GMRES without objective bounds builds the update, the only function jit compiles.
+        k = self.options.krylov_dim if self.method == "cgmres" and not bounded else 0
+        jit = self.options.jit and k > 0
+        return per_ocp(ocp, ("pmp-functions", bounded, k, jit), lambda: Functions(ocp, bounded, k, jit))
+
+    def _memory(self, ocp: OCP) -> dict:
+        """C/GMRES: (F_{t−1}, D) per set of bounded objectives, kept from this solver's previous call."""
+        return per_ocp(ocp, ("pmp-cgmres-memory", self._owner), dict)
+
+    # -- solve ----------------------------------------------------------------------
+    def solve(self, ocp: OCP, x0: np.ndarray, P: np.ndarray, scal: Scalarization, guess: Guess) -> SolveResult:
+        """Solve the barrier PMP conditions (17) of min Σ c_i J_i (s.t. J_j ≤ δ_j) from ``guess``."""
+        start = time.perf_counter()
+        bounded = tuple(j for j, _ in scal.bounds)
+        reason = per_ocp(ocp, ("pmp-support",), lambda: _unsupported(ocp))  # checks of the problem itself, once
+        if reason is not None:
+            return SolveResult.failure(self.name, ocp, guess, reason)
+        data = [np.asarray(x0, float), np.asarray(P, float), np.asarray(scal.weights, float),
+                np.asarray([d for _, d in scal.bounds], float), np.asarray(guess.U, float)]
+        if not all(np.all(np.isfinite(a)) for a in data):
+            return SolveResult.failure(self.name, ocp, guess, "invalid input: non-finite data")
+        fun = self._functions(ocp, bounded)
+        theta = Theta(data[0], data[1].T, data[2], data[3])
+        U = fun.push_inside(data[4].T)
+        continuation = self.method == "cgmres" and not bounded
+        memory = self._memory(ocp) if continuation else {}
+        kept = memory.pop(bounded, None)
+        if continuation and kept is not None and guess.lam_dyn is not None:
+            out = self._update(fun, U, theta, *kept)
+        else:
+            out = self._converge(fun, U, theta, guess, continuation)
+        finite = bool(np.all(np.isfinite(out.F)) and np.all(np.isfinite(out.Z)) and np.isfinite(out.Phi))
+        if out.ok and not (finite and fun.strictly_inside(out.U)):
+            out.ok, out.status = False, "non-finite or infeasible iterate"
+        if out.ok and continuation:
+            memory[bounded] = (out.F, out.D)
+        out.stats.update({"stationarity": float(np.max(np.abs(out.F))) if finite else float("nan"),
+                          "gamma": self.options.gamma})
+        return self._result(out, fun, theta, scal, time.perf_counter() - start)
+
+    def _update(self, fun: Functions, U: np.ndarray, theta: Theta, F_prev: np.ndarray, D: np.ndarray) -> _Outcome:
+        """One C/GMRES continuation update from the shifted guess (solvers.pmp.cgmres)."""
+        o = self.options
+        U, F, Phi, Z, Lam, J, res = fun.update(U, theta, F_prev, D, o.gamma, o.zeta_dt, o.fd_step)
+        return _Outcome(U, F, Phi, Z, Lam, J, "continuation step", 1, True, D,
+                        {"gmres_iterations": float(o.krylov_dim), "gmres_residual": res})
+
+    def _converge(self, fun: Functions, U: np.ndarray, theta: Theta, guess: Guess, continuation: bool) -> _Outcome:
+        """Newton to convergence (with the AL loop for objective bounds); C/GMRES's first call too."""
+        gamma = self.options.gamma
+        if fun.bounded:
+            U, status, iters, ok = augmented_lagrangian(fun, U, theta, guess, self.options)
+        else:
+            U, status, iters, ok = newton_homotopy(fun, U, theta, self.options, cold=guess.lam_dyn is None)
+        D = None
+        if continuation and ok:
+            # The preconditioner's model curvature: the diagonal of the Jacobian at this solution
+            # less the barrier's, floored, kept per stage and input for the following updates.
+            D = np.abs(np.diag(fun.newton(U, theta, gamma)[1]) - fun.barrier_derivatives(U, gamma)[1].ravel(order="F"))
+            D = np.maximum(D, 1e-8 * max(1.0, float(np.max(D))))
+        F, Phi, Z, Lam, J = fun.residual(U, theta, gamma)
+        return _Outcome(U, F, Phi, Z, Lam, J, status, iters, ok, D)
+
+    def _result(self, out: _Outcome, fun: Functions, theta: Theta, scal: Scalarization, elapsed: float) -> SolveResult:
+        J = out.J.ravel()
+        return SolveResult(
+            solver=self.name, status=out.status, success=out.ok, Z=out.Z.T, U=out.U.T, J=J,
+            objective=float(np.dot(scal.weights, J)), iterations=out.iterations, solve_time_s=elapsed,
+            lam_dyn=-out.Lam.T, lam_u=fun.bound_multipliers(out.U, self.options.gamma).T,
+            lam_z=np.zeros_like(out.Z.T), nu=theta.nu.copy(), stats=out.stats,
+        )

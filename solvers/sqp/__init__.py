@@ -1,0 +1,91 @@
+"""SQP on the multiple-shooting OCP: exact or Gauss-Newton Hessian, filter line search, RTI.
+
+Variables w = (z_0, u_0, …, z_N) as in the IPOPT backend; constraints z_0 = x̂, z_{k+1} = F(z_k, u_k),
+the input/state bounds and, for LO stage 2 (18b) with (20), J_j ≤ δ_j. Each iteration solves the
+subproblem of solvers/sqp/qp with
+
+* the exact Hessian of L = Σ c_i J_i + Σ ν_j (J_j − δ_j) + λᵀ g, made convex without changing the
+  QP on its feasible set when the reduced Hessian is positive definite (the Riccati-based,
+  sparsity-preserving convexification of convexify.riccati_convexify), and with its stage blocks
+  mirrored (|eigenvalue|) or clipped where it is not (far from a solution);
+  or the Gauss-Newton matrix Σ (c_i + ν_i) 2 J_rᵀ W J_r ("gauss-newton", the RTI default);
+* J_j ≤ δ_j either as the second-order cone ‖W^{1/2}(r + J_r d)‖² ≤ δ (the Gauss-Newton model of
+  J_j; with Clarabel) or linearised, J_j + ∇J_jᵀ d ≤ δ (PIQP, OSQP; and with the exact Hessian
+  after the cone phase, once the KKT residual is below cone_switch, for fast local convergence).
+
+Globalisation: the filter line search of Wächter and Biegler (2006) with one second-order
+correction (option: a non-monotone ℓ1-merit line search). Termination on the KKT residual,
+scaled like IPOPT's (tol, default 1e-8). Mode "rti": one Gauss-Newton QP from the guess (the
+shifted previous solution), full step.
+
+Modules: model (the CasADi model and its evaluation), convexify (the QP's Hessian blocks),
+globalization (line searches, trial points), kkt (the termination residual), loop (one
+solve's iteration), solver (the backend object), qp (the subproblem and its solvers).
+This module holds the backend records.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from problems.validate import choice, flag, integer, number, tolerance
+from solvers.options import Options, option
+from solvers.registry import Backend, Capabilities, Stat, Variant, register
+from solvers.sqp.solver import SQPSolver
+
+__all__ = ["RTI", "STATS", "SQPOptions", "SQPSolver"]
+
+
+@dataclass(frozen=True)
+class SQPOptions(Options):
+    mode: str = option("converged", lambda k, v: choice(k, v, ("converged", "rti")),
+                       "converged SQP, or one Gauss-Newton QP per step (real-time iteration)")
+    tol: float = option(1e-8, tolerance, "KKT residual, scaled as IPOPT's")
+    max_iter: int = option(100, lambda k, v: integer(k, v, 1, 100_000), "iteration limit")
+    acceptable_tol: float = option(1e-6, tolerance, "as IPOPT's: acceptable_iter iterates below it end as success")
+    acceptable_iter: int = option(15, lambda k, v: integer(k, v, 0, 100_000), "see acceptable_tol")
+    hessian: str = option("auto", lambda k, v: choice(k, v, ("auto", "exact", "gauss-newton")),
+                          "auto: exact, Gauss-Newton in rti")
+    convexify: str = option("mirror", lambda k, v: choice(k, v, ("mirror", "clip")), "block fallback")
+    globalization: str = option("filter", lambda k, v: choice(k, v, ("filter", "l1-merit")), "line search")
+    min_eig: float = option(1e-8, lambda k, v: number(k, v, positive=True), "floor of the convexified eigenvalues")
+    objective_bound: str = option("auto", lambda k, v: choice(k, v, ("auto", "cone", "linear")),
+                                  "J_j ≤ δ_j as a cone (auto: where the QP solver has one) or linearised")
+    cone_switch: float = option(1e-3, lambda k, v: number(k, v, nonneg=True),
+                                "KKT residual below which the linearised bound replaces the cone")
+    qp_tol: float = option(0.0, lambda k, v: number(k, v, nonneg=True), "0: tol/10 within [1e-10, 1e-9]")
+    jit: bool = option(False, flag, "compile the derivative functions to C (cached on disk)")
+    qp_max_iter: int = option(200, lambda k, v: integer(k, v, 1, 100_000), "QP iteration limit")
+
+
+STATS = {
+    "qp_s": Stat("s", "time inside the QP solver"),
+    "eval_s": Stat("s", "time evaluating functions and derivatives (line search included)"),
+    "convexify_s": Stat("s", "time making the Hessian blocks convex"),
+    "overhead_s": Stat("s", "the rest of the solve: Python between the calls"),
+    "kkt": Stat("-", "KKT residual at the returned iterate, scaled as IPOPT's"),
+    "build_s": Stat("s", "time building functions and QP patterns (first solve of a problem only)"),
+    "convexified_stages": Stat("-", "iterations whose Hessian needed a change to be convex"),
+}
+RTI = Variant("rti", {"mode": "rti"}, closed_loop_only=True,
+              approximate="one Gauss-Newton QP per step from the shifted plan: not a converged solve")
+_SQP_CAPABILITIES = Capabilities(objective_bounds=True, state_bounds=True, multipliers=True, rti=True)
+
+for _qp, _method, _extra in (
+    ("clarabel", "SQP, exact Hessian convexified, filter line search; QPs by Clarabel's native API", {}),
+    ("piqp", "SQP, exact Hessian convexified, filter line search; QPs by PIQP's native sparse API", {}),
+    ("cvxpy-clarabel", "the same SQP, QPs through cvxpy (DPP, built once) to Clarabel", {}),
+    ("cvxpy-piqp", "the same SQP, QPs through cvxpy (DPP, built once) to PIQP", {}),
+    ("cvxpy-osqp", "the same SQP, QPs through cvxpy to OSQP (ADMM)",
+     {"agreement_tol": 1e-4, "default": False, "requires": ("osqp",),
+      "not_default": "OSQP fails the SQP subproblems at its iteration limit (measured: 20 of 20 steps, ~1 s each)"}),
+):
+    register(Backend(
+        name=f"sqp-{_qp}", method=_method, options=SQPOptions,
+        factory=lambda name, options, qp=_qp: SQPSolver(name, options, qp),
+        capabilities=_SQP_CAPABILITIES, stats=STATS,
+        # The RTI variant is compared for the native QP interfaces; through cvxpy it would add only
+        # the modelling layer's overhead, which the converged cvxpy runs already show.
+        variants=(RTI,) if _qp in ("clarabel", "piqp") else (),
+        **{"requires": (_qp.removeprefix("cvxpy-"),) if _qp.startswith("cvxpy-") else (_qp,), **_extra},
+    ))

@@ -1,0 +1,102 @@
+"""Positive semidefinite Hessian blocks for the QP: which curvature, and how it is made convex.
+
+* The exact Hessian of L = Σ c_i J_i + Σ ν_j (J_j − δ_j) + λᵀ g is made convex without changing
+  the QP on its feasible set when the reduced Hessian is positive definite (the Riccati-based,
+  sparsity-preserving convexification of riccati_convexify), and with its stage blocks
+  mirrored (|eigenvalue|) or clipped where it is not (far from a solution);
+* or the Gauss-Newton matrix Σ (c_i + ν_i) 2 J_rᵀ W J_r ("gauss-newton", the RTI default).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg.lapack import dposv as _dposv
+
+from solvers.sqp.model import Evaluation
+
+
+def curvature_weights(exact: bool, c: np.ndarray, nu: np.ndarray, bounded: tuple,
+                      cones: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Weights of the exact (se) and Gauss-Newton (sg) objective curvature in the Hessian blocks."""
+    total = c.copy()
+    for j, v in zip(bounded, nu):
+        total[j] += v
+    if exact:
+        return total, np.zeros_like(c)
+    sg = total.copy()
+    for j, v in zip(bounded, nu):
+        if j in cones:
+            sg[j] -= v  # the cone carries ν · 2 J_rᵀ W J_r itself
+    return np.zeros_like(c), sg
+
+
+def convexify_blocks(H: np.ndarray, how: str, floor: float) -> np.ndarray:
+    """Symmetric blocks with their eigenvalues mirrored (|λ|) or clipped, and floored at ``floor``."""
+    w, V = np.linalg.eigh(H)
+    w = np.maximum(np.abs(w) if how == "mirror" else w, floor)
+    return (V * w[..., None, :]) @ np.swapaxes(V, -1, -2)
+
+
+def riccati_convexify(H: np.ndarray, HN: np.ndarray, A: np.ndarray, B: np.ndarray, b: np.ndarray,
+                      floor: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Stage blocks made positive definite without changing the QP on its feasible set.
+
+    The sparsity-preserving convexification of Verschueren et al. (2017): with e_{k+1} =
+    C_k v_k + b_{k+1} (C_k = [A_k B_k], v_k = (d_z,k, d_u,k)), the term ½ eᵀ P_{k+1} e moves from
+    block k+1 to block k as ½ v_kᵀ C_kᵀ P C_k v_k + (C_kᵀ P b_{k+1})ᵀ v_k, which leaves the objective
+    unchanged wherever the dynamics rows hold (z_0 is fixed by its own row). P_k is the
+    Riccati cost-to-go, so the blocks are M_k − diag(P_k, 0) with M_k = H_k + C_kᵀ P_{k+1} C_k (Schur
+    complement ``floor``·I), positive definite exactly when every M_uu,k is, i.e. when the
+    condensed (reduced) Hessian is: the exact Hessian is kept wherever the QP is convex on its
+    feasible set. The equality multipliers of the modified QP differ by P_k d_z,k.
+    Returns (H̃, H̃_N, Δq, P (N+1, nx, nx)), or None where some M_uu,k is not positive definite.
+    """
+    N, nx = A.shape[0], A.shape[1]
+    eye = floor * np.eye(nx)
+    C = np.concatenate([A, B], axis=2)
+    Ht = H.copy()
+    Ps = np.empty((N + 1, nx, nx))
+    PCs = np.empty_like(C)
+    Ps[N] = HN - eye
+    for k in range(N - 1, -1, -1):
+        PC = PCs[k] = Ps[k + 1] @ C[k]
+        M = Ht[k]
+        M += C[k].T @ PC
+        Muz = M[nx:, :nx]
+        chol, K, info = _dposv(M[nx:, nx:], Muz, lower=1)
+        if info != 0 or np.min(np.diagonal(chol)) ** 2 < floor:
+            return None
+        P = M[:nx, :nx] - Muz.T @ K - eye
+        P = Ps[k] = 0.5 * (P + P.T)  # rounding would make the recursion drift from symmetry
+        M[:nx, :nx] -= P
+        M[:nx, nx:] = Muz.T
+    dq = np.einsum("kij,ki->kj", PCs, b[1:])
+    return Ht, eye.copy(), dq.ravel(), Ps
+
+
+def exact_qp_hessian(ev: Evaluation, b: np.ndarray, q: np.ndarray, nu: np.ndarray, cones: tuple, how: str,
+                     floor: float, mirror: bool = False) -> tuple:
+    """Positive semidefinite blocks for the exact Hessian of the Lagrangian (see riccati_convexify).
+
+    With a cone, the cone itself carries ν · 2 J_rᵀ W J_r of the bounded objective: the blocks
+    should hold the rest. When that rest is not convex on the feasible set, the blocks keep the
+    whole Lagrangian Hessian (the cone's curvature then counts twice: a safe, slower step), and
+    when even that is not, each block is mirrored (or clipped: ``how``). Returns (H, H_N, q, P or
+    None, modified).
+    """
+    N, nv = ev.H.shape[0], ev.H.shape[1]
+    candidates = []
+    if cones:
+        gn = sum(2.0 * v * np.einsum("kri,krj->kij", Jw, Jw) for v, Jw in zip(nu, ev.cone_J))
+        gnN = sum(2.0 * v * JN.T @ JN for v, JN in zip(nu, ev.cone_JN))
+        candidates.append((ev.H - gn, ev.HN - gnN))
+    candidates.append((ev.H, ev.HN))
+    for i, (H, HN) in enumerate([] if mirror else candidates):
+        out = riccati_convexify(H, HN, ev.A, ev.B, b, floor)
+        if out is not None:
+            Ht, HtN, dq, Ps = out
+            qt = q.copy()
+            qt[: N * nv] += dq
+            return Ht, HtN, qt, Ps, i
+    H, HN = candidates[-1]
+    return convexify_blocks(H, how, floor), convexify_blocks(HN, how, floor), q, None, len(candidates)

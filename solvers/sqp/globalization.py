@@ -1,0 +1,125 @@
+"""Globalisation of the SQP: the filter line search, or a non-monotone ℓ1-merit line search.
+
+The filter line search of Wächter and Biegler (2006), without restoration phase, with one
+second-order correction when the full step is rejected; φ = s_f f is IPOPT's scaled
+objective, θ = ‖g‖₁ + Σ s_b max(0, J_j − δ_j) the constraint violation. The option
+"l1-merit" backtracks on f + μ θ against the worst of the last MEMORY accepted iterates.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from solvers.sqp.model import Evaluation, SolveData
+from solvers.sqp.qp import QPSolution
+
+ARMIJO = 1e-4
+TINY_STEP = 1e-11  # relative to the iterate: below it, a step is taken without line search
+MEMORY = 4  # ℓ1 merit: non-monotone reference, the worst merit of the last MEMORY accepted iterates
+GAMMA_THETA, GAMMA_PHI, S_THETA, S_PHI = 1e-5, 1e-5, 1.1, 2.3  # the filter's constants, as in IPOPT
+THETA_MAX = 1e4  # relative to max(1, θ_0), as IPOPT
+BOUND_EXCESS = 1.0  # see Filter.search
+BACKTRACKS = 40
+
+
+def trial(data: SolveData, w: np.ndarray, d: np.ndarray, alpha: float, s_b) -> tuple:
+    """(f, θ, g, J) at w + αd: objective, violation ‖g‖₁ + Σ s_b max(0, J_j − δ_j), defects, objectives."""
+    model = data.model
+    J, F = model.values(w + alpha * d, data.P)
+    Z = (w + alpha * d)[model.iz]
+    g = np.vstack([Z[:1] - data.x0, Z[1:] - F])
+    return float(data.c @ J), violation(J, g, data.bounded, data.delta, s_b), g, J
+
+
+def violation(J, g, bounded, delta, s_b) -> float:
+    Jb = J[list(bounded)] if len(bounded) else np.zeros(0)
+    return float(np.abs(g).sum() + (s_b * np.maximum(Jb - delta, 0.0)).sum())
+
+
+class Filter:
+    """The filter line search of Wächter and Biegler (2006), without restoration phase.
+
+    φ = s_f f (IPOPT's scaled objective), θ the constraint violation. A step is taken on the
+    Armijo condition for φ when the iterate is nearly feasible and the step is a descent
+    direction that dominates θ (switching condition); otherwise it must reduce θ or φ by a
+    margin and not be dominated by the filter, which then grows.
+    """
+
+    def __init__(self) -> None:
+        self.entries: list[tuple[float, float]] = []
+        self.theta_max = self.theta_min = None
+
+    def search(self, data: SolveData, w: np.ndarray, sol: QPSolution, ev: Evaluation, q: np.ndarray, scale: tuple,
+               correction: Callable[[np.ndarray], QPSolution | None] | None = None) -> tuple:
+        """(α, QP solution) of an acceptable step, or (None, sol); one second-order correction if α = 1 fails."""
+        s_f, s_b = scale
+        bounded, delta = data.bounded, data.delta
+        phi, theta = s_f * float(data.c @ ev.J), violation(ev.J, ev.g, bounded, delta, s_b)
+        if self.theta_max is None:
+            self.theta_max, self.theta_min = THETA_MAX * max(1.0, theta), 1e-4 * max(1.0, theta)
+        # Comparisons allow for rounding in φ (IPOPT's relative 10 ε_mach), or steps near the
+        # solution, whose predicted decrease is below rounding, would never pass.
+        tol_phi = 10 * np.finfo(float).eps * max(1.0, abs(phi))
+
+        # The objective bounds are held near: a trial may not exceed δ_j by more than max(1, |δ_j|)
+        # (or the start's excess). Starting at the J_1-optimum of LO stage 1, where ∇J_1 ≈ 0, the
+        # linearised bound says nothing, and the filter alone lets J_1 run far above δ.
+        excess0 = ev.J[list(bounded)] - delta if len(bounded) else np.zeros(0)
+        cap = np.maximum(BOUND_EXCESS * np.maximum(1.0, np.abs(delta)), excess0)
+
+        def within_bound(J_t: np.ndarray) -> bool:
+            return not len(bounded) or bool(np.all(J_t[list(bounded)] - delta <= cap))
+
+        def acceptable(alpha: float, slope: float, f_t: float, theta_t: float) -> bool:
+            return self._acceptable(phi, theta, tol_phi, alpha, slope, s_f * f_t, theta_t)
+
+        d = sol.d
+        slope = s_f * float(q @ d)
+        alpha = 1.0
+        for i in range(BACKTRACKS):
+            f_t, theta_t, g_t, J_t = trial(data, w, d, alpha, s_b)
+            if within_bound(J_t) and acceptable(alpha, slope, f_t, theta_t):
+                return alpha, sol
+            if i == 0 and correction is not None and np.isfinite(theta_t):
+                soc = correction(g_t)
+                if soc is not None:
+                    f_c, theta_c, _, J_c = trial(data, w, soc.d, 1.0, s_b)
+                    if within_bound(J_c) and acceptable(1.0, slope, f_c, theta_c):
+                        return 1.0, soc
+            alpha *= 0.5
+        return None, sol
+
+    def _acceptable(self, phi: float, theta: float, tol_phi: float, alpha: float, slope: float, phi_t: float,
+                    theta_t: float) -> bool:
+        """Whether the trial (φ_t, θ_t) at step α is accepted from (φ, θ); an accepted θ-step grows the filter."""
+        if not (np.isfinite(phi_t) and np.isfinite(theta_t) and theta_t <= self.theta_max):
+            return False
+        if any(theta_t >= th and phi_t >= ph + tol_phi for th, ph in self.entries):
+            return False
+        switching = slope < 0 and alpha * (-slope) ** S_PHI > theta**S_THETA
+        if theta <= self.theta_min and switching:
+            return phi_t <= phi + ARMIJO * alpha * slope + tol_phi
+        if theta_t <= (1 - GAMMA_THETA) * theta or phi_t <= phi - GAMMA_PHI * theta + tol_phi:
+            self.entries.append(((1 - GAMMA_THETA) * theta, phi - GAMMA_PHI * theta))
+            return True
+        return False
+
+
+def l1_line_search(data: SolveData, w: np.ndarray, d: np.ndarray, ev: Evaluation, q: np.ndarray, mu: float,
+                   history: list) -> tuple:
+    """Backtracking on φ = f + μ (‖g‖₁ + Σ max(0, J_j − δ_j)); returns (α, history) or (None, history)."""
+    ones = np.ones(len(data.bounded))
+    f0, v0 = float(data.c @ ev.J), violation(ev.J, ev.g, data.bounded, data.delta, ones)
+    history = (history + [(f0, v0)])[-MEMORY:]
+    ref = max(f + mu * v for f, v in history)
+    slope = float(q @ d) - mu * v0
+    alpha = 1.0
+    for _ in range(BACKTRACKS):
+        f, v, _, _ = trial(data, w, d, alpha, ones)
+        phi = f + mu * v
+        if np.isfinite(phi) and phi <= ref + ARMIJO * alpha * min(slope, 0.0):
+            return alpha, history
+        alpha *= 0.5
+    return None, history

@@ -1,0 +1,216 @@
+"""One SQP solve: the start, the evaluation and termination tests, the subproblem, the step.
+
+Each iteration evaluates the model at w (one call), tests termination on the scaled KKT
+residual (kkt.py), assembles the QP (convexify.py) and solves it, finds the step length
+(globalization.py; full step in RTI) and moves w and the multipliers. With a cone for
+J_j ≤ δ_j and the exact Hessian, the linearised bound takes over once the KKT residual
+is below ``cone_switch`` after a full step, or when the cone QP fails numerically.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from problems.ocp import Guess
+from solvers.sqp.convexify import curvature_weights, exact_qp_hessian
+from solvers.sqp.globalization import TINY_STEP, Filter, l1_line_search
+from solvers.sqp.kkt import kkt_residual, objective_scaling
+from solvers.sqp.model import Evaluation, SolveData
+from solvers.sqp.qp import QPData, QPSolution
+
+if TYPE_CHECKING:
+    from solvers.sqp import SQPOptions
+
+
+def _multipliers(a: np.ndarray | None, shape: tuple) -> np.ndarray:
+    if a is None or np.shape(a) != shape or not np.all(np.isfinite(a)):
+        return np.zeros(shape)
+    return np.array(a, dtype=float)
+
+
+class Iteration:
+    """The state of one solve (iterate, multipliers, filter, counters, timers) and its steps."""
+
+    def __init__(self, options: "SQPOptions", exact: bool, data: SolveData, qp, qp_local, cones: tuple,
+                 guess: Guess, capture: list | None, trace: list) -> None:
+        self.o, self.exact, self.data = options, exact, data
+        self.qp, self.qp_local, self.cones = qp, qp_local, cones
+        self.capture, self.trace = capture, trace
+        self.rti = options.mode == "rti"
+        self.mu = 0.0  # ℓ1 penalty
+        self.history: list[tuple[float, float]] = []
+        self.status, self.success, self.it, self.kkt = "max_iter", False, 0, np.inf
+        self.ev: Evaluation | None = None
+        self.alpha, self.n_modified, self.n_acceptable = 0.0, 0, 0
+        self.filter = Filter()
+        self.use_cone = bool(cones)
+        self.t_eval = self.t_qp = self.t_conv = 0.0
+        self._start(guess)
+
+    def _start(self, guess: Guess) -> None:
+        """The guess with z_0 = x̂, projected onto the (linear) bounds so every step stays inside."""
+        model, N, nx = self.data.model, self.data.model.N, self.data.model.nx
+        w = np.empty(model.n)
+        w[model.iz], w[model.iu] = guess.Z, guess.U
+        w[model.iz[0]] = self.data.x0
+        self.w = np.clip(w, model.lbw, model.ubw)
+        self.lam = _multipliers(guess.lam_dyn, (N + 1, nx))
+        self.lam_b = np.zeros(model.n)
+        if guess.lam_u is not None and guess.lam_u.shape == model.iu.shape:
+            self.lam_b[model.iu] = guess.lam_u
+        if guess.lam_z is not None and guess.lam_z.shape == model.iz.shape:
+            self.lam_b[model.iz[1:]] = guess.lam_z[1:]
+        self.nu = np.zeros(len(self.data.bounded))
+        if guess.nu is not None and len(guess.nu) == len(self.data.bounded):
+            self.nu = np.maximum(np.asarray(guess.nu, float), 0.0)
+
+    def run(self) -> None:
+        """Iterate until a termination test or a failure sets the status."""
+        while True:
+            if self._evaluate() or self._terminated():
+                return
+            solved = self._solve_subproblem()
+            if solved is None:  # the cone gave way to the linearised bound: the same iterate again
+                continue
+            sol, Ps = solved
+            self.it += 1
+            if not sol.success:
+                self.status = f"qp_failed: {sol.status}"
+                return
+            step = self._step_length(sol, Ps)
+            if step is None:
+                return
+            self._take_step(*step, Ps)
+            if self.rti:
+                self._finish_rti()
+                return
+
+    # -- evaluation and termination -----------------------------------------------------
+    def _evaluate(self) -> bool:
+        """Values, derivatives and Hessian blocks at w, and the KKT residual; True on a failed evaluation."""
+        data = self.data
+        t0 = time.perf_counter()
+        self.se, self.sg = curvature_weights(self.exact, data.c, self.nu, data.bounded, self.cones)
+        ev = self.ev = data.model.evaluate(self.w, data.x0, data.P, self.lam, self.se, self.sg)
+        self.t_eval += time.perf_counter() - t0
+        if not (np.all(np.isfinite(ev.J)) and np.all(np.isfinite(ev.G)) and np.all(np.isfinite(ev.H))):
+            self.status = "evaluation_failed: non-finite function or derivative"
+            return True
+        if self.it == 0:
+            # IPOPT's gradient-based objective scaling at the start, so that tol means the same.
+            self.scale = objective_scaling(ev, data.c, data.bounded)
+        self.kkt = kkt_residual(data, ev, self.w, self.lam, self.lam_b, self.nu, self.scale)
+        self.trace.append((self.kkt, self.alpha))
+        if self.use_cone and self.exact and self.alpha == 1.0 and self.kkt <= self.o.cone_switch:
+            self.use_cone = False
+        return False
+
+    def _terminated(self) -> bool:
+        """The termination tests at the evaluated iterate (RTI: after its one step only)."""
+        o = self.o
+        if self.kkt <= o.tol and not self.rti:
+            self.status, self.success = "converged", True
+            return True
+        self.n_acceptable = self.n_acceptable + 1 if self.kkt <= o.acceptable_tol else 0
+        if o.acceptable_iter and self.n_acceptable >= o.acceptable_iter and not self.rti:
+            self.status, self.success = "acceptable", True
+            return True
+        return self.it >= (1 if self.rti else o.max_iter)
+
+    # -- the subproblem -------------------------------------------------------------------
+    def _assemble(self, b: np.ndarray, mirror: bool = False) -> tuple[QPData, np.ndarray | None, int]:
+        """The QP at w with equality right-hand side b: (data, Riccati P_k or None, convexified stages)."""
+        ev, model, data, o = self.ev, self.data.model, self.data, self.o
+        if self.exact:
+            H, HN, qt, Ps, n_mod = exact_qp_hessian(ev, b, self.q, self.nu, self.cones if self.use_cone else (),
+                                                    o.convexify, o.min_eig, mirror)
+        else:
+            H, HN, qt, Ps, n_mod = ev.H, ev.HN, self.q, None, 0
+        qp_data = QPData(H=H, HN=HN, q=qt, A=ev.A, B=ev.B, b=b.ravel(), lb=model.lbw - self.w, ub=model.ubw - self.w)
+        if self.use_cone:
+            qp_data.cone_r, qp_data.cone_J, qp_data.cone_JN = ev.cone_r, ev.cone_J, ev.cone_JN
+            qp_data.cone_t = [float(np.sqrt(max(d, 0.0))) for d in data.delta]
+        elif data.bounded:
+            qp_data.lin_g, qp_data.lin_h = ev.G[list(data.bounded)], data.delta - ev.J[list(data.bounded)]
+        return qp_data, Ps, n_mod
+
+    def _solve_subproblem(self) -> tuple[QPSolution, np.ndarray | None] | None:
+        """(QP solution, Riccati P_k or None); None where the cone QP failed and the linearised bound takes over."""
+        t0 = time.perf_counter()
+        self.q = self.data.c @ self.ev.G
+        qp_data, Ps, n_mod = self._assemble(-self.ev.g)
+        self.n_modified += n_mod
+        self.t_conv += time.perf_counter() - t0
+        qp = self.qp_now = self.qp if self.use_cone or not self.cones else self.qp_local
+        sol = qp.solve(qp_data)
+        if self.capture is not None:  # for cross-checks of the QP layer
+            self.capture.append((qp.s, qp_data, sol))
+        self.t_qp += sol.time_s
+        if not sol.success and self.use_cone and self.exact and not sol.status.endswith("Infeasible"):
+            self.use_cone = False  # the cone subproblem ran into numerical trouble: go on with the linearised bound
+            return None
+        if not sol.success and self.exact and Ps is not None and "INFEASIBLE" not in sol.status.upper():
+            # The Riccati-transformed blocks can be badly scaled (a large ν): retry with mirrored blocks.
+            qp_data, Ps, _ = self._assemble(-self.ev.g, mirror=True)
+            sol = qp.solve(qp_data)
+            self.t_qp += sol.time_s
+        return sol, Ps
+
+    def _correction(self, g_trial: np.ndarray) -> QPSolution | None:
+        """Second-order correction: the QP again with the defects at w + d subtracted."""
+        qp_data, _, _ = self._assemble(-self.ev.g - g_trial)  # same H, so the same P_k
+        sol = self.qp_now.solve(qp_data)
+        self.t_qp += sol.time_s
+        return sol if sol.success else None
+
+    # -- the step -------------------------------------------------------------------------
+    def _multipliers_of(self, sol: QPSolution, Ps: np.ndarray | None) -> np.ndarray:
+        """The equality multipliers y of the unmodified QP (the Riccati transformation shifts them by P_k d_z,k)."""
+        model = self.data.model
+        y = sol.y.reshape(model.N + 1, model.nx)
+        if Ps is not None:
+            y = y + np.einsum("kij,kj->ki", Ps, sol.d[model.iz])
+        return y
+
+    def _step_length(self, sol: QPSolution, Ps: np.ndarray | None) -> tuple[float, QPSolution] | None:
+        """(α, the QP solution stepped along: the correction's if taken); None where the line search failed."""
+        if self.rti:
+            return 1.0, sol
+        y = self._multipliers_of(sol, Ps)
+        self.mu = max(self.mu, 1.1 * max(np.max(np.abs(y), initial=0.0), np.max(sol.nu, initial=0.0)) + 1e-8)
+        t0 = time.perf_counter()
+        if self.o.globalization == "filter":
+            alpha, sol = self.filter.search(self.data, self.w, sol, self.ev, self.q, self.scale, self._correction)
+        else:
+            alpha, self.history = l1_line_search(self.data, self.w, sol.d, self.ev, self.q, self.mu, self.history)
+        self.t_eval += time.perf_counter() - t0
+        if alpha is None and np.max(np.abs(sol.d)) <= TINY_STEP * (1.0 + np.max(np.abs(self.w))):
+            alpha = 1.0  # a step at rounding level: merit values cannot tell it apart (IPOPT: tiny step)
+        if alpha is None:
+            acceptable = self.kkt <= self.o.acceptable_tol
+            self.status, self.success = ("acceptable", True) if acceptable else ("line_search_failed", False)
+            return None
+        return alpha, sol
+
+    def _take_step(self, alpha: float, sol: QPSolution, Ps: np.ndarray | None) -> None:
+        model = self.data.model
+        y = self._multipliers_of(sol, Ps)
+        w = np.clip(self.w + alpha * sol.d, model.lbw, model.ubw)
+        w[model.iz[0]] = self.data.x0  # d_z0 = 0 up to the QP's rounding: keep z_0 = x̂ exact
+        self.w, self.alpha = w, alpha
+        self.lam = self.lam + alpha * (y - self.lam)
+        self.lam_b = self.lam_b + alpha * (sol.lam_b - self.lam_b)
+        self.nu = np.maximum(self.nu + alpha * (sol.nu - self.nu), 0.0)
+
+    def _finish_rti(self) -> None:
+        """RTI: the objectives and the KKT residual at the new iterate, without a Hessian."""
+        data = self.data
+        t0 = time.perf_counter()
+        self.ev = data.model.evaluate(self.w, data.x0, data.P, self.lam, self.se, self.sg, hessian=False)
+        self.t_eval += time.perf_counter() - t0
+        self.kkt = kkt_residual(data, self.ev, self.w, self.lam, self.lam_b, self.nu, self.scale)
+        finite = np.all(np.isfinite(self.w)) and np.all(np.isfinite(self.ev.J))
+        self.status, self.success = ("rti", True) if finite else ("evaluation_failed: non-finite iterate", False)

@@ -1,0 +1,79 @@
+"""Fuzzed closed loops: scenarios drawn in the documented ranges, every default configuration, 30 steps.
+
+Nothing may raise, every step has a status, the applied inputs stay within their bounds
+and the run's files are written. The counts per backend and status are printed (-s).
+MOMPC_FUZZ_CASES sets the number of cases (default 100; the benchmark-marked run in
+bench/test_fuzz.py draws 1000).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections import Counter
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from bench.closed_loop import run_closed_loop, write_run
+from problems.build import build_problem
+from problems.scenario import parse_scenario
+from solvers import configurations
+
+CASES = int(os.environ.get("MOMPC_FUZZ_CASES", "100"))
+STEPS = 30
+LABELS = [c.label for c in configurations()]
+COUNTS: Counter = Counter()
+
+PATHS = st.one_of(
+    st.builds(lambda a, k: {"type": "sinusoid", "amplitude": a, "wavenumber": k},
+              st.floats(0.0, 3.0), st.floats(0.1, 2.0)),
+    st.builds(lambda x, y, h: {"type": "line", "origin": [x, y], "heading": h},
+              st.floats(-5, 5), st.floats(-5, 5), st.floats(-math.pi, math.pi)),
+    st.builds(lambda r, cx, cy: {"type": "circle", "radius": r, "center": [cx, cy]},
+              st.floats(1.0, 20.0), st.floats(-5, 5), st.floats(-5, 5)),
+    st.builds(lambda a: {"type": "figure8", "size": a}, st.floats(1.0, 10.0)),
+    st.just({"type": "waypoints", "points": [[0, 0], [2, 1], [4, 0], [6, -1], [8, 0]]}),
+)
+
+
+@st.composite
+def scenarios(draw):
+    formulation = draw(st.sampled_from(["ws", "lo"]))
+    mpc = {"formulation": formulation, "conventions": draw(st.sampled_from(["paper", "authors"])),
+           "horizon": draw(st.integers(3, 12))}
+    if formulation == "ws":
+        mpc["beta"] = draw(st.sampled_from([0.1, 1.0, 10.0]))
+    else:
+        mpc["epsilon_rel"] = draw(st.sampled_from([0.0, 0.01, 0.1, 1.0]))
+    distance, bearing = draw(st.floats(0.0, 10.0)), draw(st.floats(-math.pi, math.pi))
+    state = [distance * math.cos(bearing), distance * math.sin(bearing), draw(st.floats(-math.pi, math.pi)),
+             draw(st.floats(-1.0, 1.5)), draw(st.floats(-0.5, 0.5)), draw(st.floats(-0.5, 0.5))]
+    return {"path": draw(PATHS), "mpc": mpc, "initial": {"state": state, "s": draw(st.floats(-2.0, 5.0))},
+            "sim": {"duration": 10.0}}
+
+
+@settings(max_examples=CASES, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+@given(spec=scenarios(), which=st.integers(0, len(LABELS) - 1))
+def test_fuzzed_closed_loops(tmp_path_factory, spec, which):
+    config = configurations([LABELS[which]])[0]
+    problem = build_problem(parse_scenario(spec, name="fuzz"))
+    log = run_closed_loop(problem, config.make(), steps=STEPS)
+    out = tmp_path_factory.mktemp("run")
+    summary = write_run(log, out, config.record())
+    applied = log.rows[:-1]
+    assert applied and all(str(r.get("status", "")) for r in applied)
+    U = np.array([[r["Fu"], r["Fv"], r["Fr"], r["vs"]] for r in applied])
+    ocp = problem.ocp
+    assert np.all(U <= ocp.ubu + 1e-9 * np.maximum(1, abs(ocp.ubu))), U
+    assert np.all(U >= ocp.lbu - 1e-9 * np.maximum(1, abs(ocp.lbu))), U
+    assert summary["run_status"] != "bound_violation"
+    for r in applied:
+        COUNTS[(config.label, str(r["status"]).split(":")[0])] += 1
+    COUNTS[(config.label, f"run {log.status}")] += 1
+
+
+def teardown_module():
+    for (label, status), n in sorted(COUNTS.items()):
+        print(f"fuzz: {label:<22} {status:<40} {n}")
