@@ -85,7 +85,8 @@ def load_study(folder: str | Path) -> Study:
     if not isinstance(manifest, dict) or not isinstance(manifest.get("run_keys"), list):
         raise StudyFileError(f"{folder / MANIFEST}: run_keys: missing")
     try:
-        db = sqlite3.connect(f"file:{folder / STORE}?mode=ro", uri=True)
+        # Read-write mode, SELECTs only: a read-only connection to a WAL database leaves an empty -wal file behind.
+        db = sqlite3.connect(f"file:{folder / STORE}?mode=rw", uri=True)
         try:
             runs = pd.read_sql_query("SELECT * FROM runs", db)
             envs = {k: json.loads(v) for k, v in db.execute("SELECT id, value FROM environments")}

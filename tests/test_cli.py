@@ -107,7 +107,7 @@ def test_subprocess_prints_no_traceback(tmp_path):
     bad = _write(tmp_path, BASE.replace("horizon = 10", "horizon = -1"))
     proc = subprocess.run([sys.executable, "-m", "bench.cli", "solve", bad], capture_output=True, text=True)
     assert proc.returncode == 2
-    assert proc.stderr == "error: mpc.horizon: must be an integer in [1, 1000], got -1\n"
+    assert proc.stderr == "error: mpc.horizon: must be an integer in [1, 200], got -1\n"
     assert "Traceback" not in proc.stderr + proc.stdout
 
 
