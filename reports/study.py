@@ -46,7 +46,7 @@ import pandas as pd  # noqa: E402
 
 SHIFT_MS = 1.0
 SOLVED_FRACTION = 0.99
-QUALITY_TIE = 0.01
+QUALITY_TIE = 0.05
 SAME_ANSWER_M = 0.01
 BUDGETS = (("0.1 ms", "ok_within_100us"), ("1 ms", "ok_within_1ms"), ("10 ms", "ok_within_10ms"),
            ("Δt", "ok_within_dt"))

@@ -51,7 +51,7 @@ from solvers.result import SolveResult
 class ControlOptimalOptions(Options):
     method: str = option("SLSQP", lambda k, v: choice(k, v, ("SLSQP", "trust-constr")),
                          "scipy.optimize.minimize method (trust-constr does not converge here within max_iter)")
-    ftol: float = option(1e-5, tolerance,
+    ftol: float = option(1e-4, tolerance,
                          "SLSQP's ftol: absolute, on the objective's change and its KKT measures "
                          "(trust-constr: gtol and xtol); below ~1e-6 SLSQP ends in 'Positive directional "
                          "derivative for linesearch' at the same point (finite-difference gradients)")

@@ -28,7 +28,7 @@ def _agrees(pb, z0, P, scal, r, ref):
     """Same answer as the reference: objective gap within agreement_tol, a KKT point, same multipliers."""
     assert r.success, r.status
     assert abs(_gap(r.objective, ref.objective)) <= RECORD.agreement_tol, (r.objective, ref.objective)
-    assert kkt_report(pb.ocp, z0, P, scal, r.U, r.nu if len(r.nu) else None).worst <= 1e-6
+    assert kkt_report(pb.ocp, z0, P, scal, r.U, r.nu if len(r.nu) else None).worst <= 1e-6  # its ν included
     np.testing.assert_array_equal(r.Z[0], z0)
     np.testing.assert_allclose(r.Z, pb.ocp.rollout(z0, r.U), atol=1e-8)
     np.testing.assert_allclose(r.U, ref.U, rtol=0, atol=1e-6 * max(1.0, np.abs(ref.U).max()))

@@ -7,7 +7,6 @@ import pytest
 
 from bench.closed_loop import run_closed_loop
 from bench.kkt import kkt_report
-from bench.metrics import summarize
 from bench.theorem1 import theorem1_case
 from problems.build import build_problem
 from problems.ocp import Guess, Scalarization
@@ -106,7 +105,7 @@ def test_kkt_check_can_fail():
 def test_closed_loop_paper_ws_converges_within_bounds():
     pb = problem_for("paper-ws")
     log = run_closed_loop(pb, make_solver("ipopt"))
-    s = summarize(log)
+    s = log.metrics()
     assert s["steps"] == 200 and s["failed_steps"] == 0
     assert s["final_path_error"] < 0.01
     assert s["rms_path_error_second_half"] < 0.01

@@ -66,8 +66,19 @@ class InProcess:
         pass
 
 
+def _die_with_parent() -> None:
+    """Linux: this worker gets SIGKILL when the study process dies (even by SIGKILL), never outliving it."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def _worker_main(conn) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it ends the workers
+    _die_with_parent()
     pin_threads()
     while True:
         try:

@@ -92,7 +92,7 @@ def _write_scenarios(folder: Path, runs: list[RunSpec]) -> None:
 
 
 def _row(spec_name: str, run: RunSpec, result: dict, traj: str | None, env_id: str, engine: str,
-         workers: int) -> dict[str, Any]:
+         workers: int, backend: str) -> dict[str, Any]:
     from bench.serialize import jsonable
 
     sc = run.point.scenario
@@ -103,7 +103,7 @@ def _row(spec_name: str, run: RunSpec, result: dict, traj: str | None, env_id: s
         "scenario_file": scenario_file(run.point, run.label, run.options),
         "reproducible": int(run.point.reproducible), "plant": run.point.plant or None,
         "axis_values": jsonable(run.point.values), "role": run.role, "solver": run.label,
-        "backend": run.label if "record" not in result else result["record"]["name"],
+        "backend": backend,
         "options": run.resolved_options, "repeat": run.repeat,
         "formulation": mpc.get("formulation", "ws"), "horizon": int(mpc.get("horizon", 10)),
         "dt": float(mpc.get("dt", 0.1)), "path_type": sc.get("path", {}).get("type"),
@@ -165,6 +165,7 @@ def run_study(spec: StudySpec, folder: str | Path, *, workers: int | None = None
             "trajectory_format": store.TRAJECTORY_FORMAT, "engine": engine.name, "workers": engine.workers,
             "environment": env_id,
         })
+        backend_of = {label: configuration(label).backend.name for label in {r.label for r in runs}}
         tasks = []
         for r in todo:
             backend = configuration(r.label).backend
@@ -183,7 +184,8 @@ def run_study(spec: StudySpec, folder: str | Path, *, workers: int | None = None
                 extra = tuple(sorted({k for row in result["rows"] for k in row if k.startswith(("stat_", "ctrl_"))}))
                 columns = columns_cache.setdefault(extra, TRAJECTORY_COLUMNS + extra)
                 traj = store.write_trajectory(folder, run.run_key, result["rows"], columns)
-            store.insert(db, _row(spec.name, run, result, traj, env_id, engine.name, engine.workers))
+            store.insert(db, _row(spec.name, run, result, traj, env_id, engine.name, engine.workers,
+                                  backend_of[run.label]))
             if result["status"] != "ok":
                 failures += 1
             if bar is not None:

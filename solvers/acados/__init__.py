@@ -60,6 +60,9 @@ class AcadosOptions(Options):
 
     tol: float = option(1e-8, tolerance, "acados' tolerance on each of its residuals (stationarity, "
                         "equalities, inequalities, complementarity; inf-norms, unscaled)")
+    acceptable_tol: float = option(1e-6, tolerance, "a solve that reaches max_iter with all of acados' residuals "
+                                   "below this ends as success, status 'acceptable' (CONVEXIFY converges only "
+                                   "linearly where its Riccati test regularises at the solution)")
     max_iter: int = option(100, lambda k, v: integer(k, v, 1, 10_000), "SQP iteration limit")
     hessian: str = option("EXACT", lambda k, v: choice(k, v, HESSIANS), "hessian_approx")
     regularize: str = option("CONVEXIFY", lambda k, v: choice(k, v, REGULARIZATIONS),
@@ -91,6 +94,8 @@ class AcadosOptions(Options):
                                     "largest weight, so the convexified QP blocks stay well conditioned")
     scale_inputs: bool = option(True, flag, "solve for u / D, D the largest bound of each input (an exact change "
                                 "of variables; without it HPIPM fails on the convexified QPs away from the solution)")
+
+    verbose: bool = option(False, flag, "let acados' messages through to stdout (by default they are discarded)")
 
     def check(self) -> None:
         if self.cost == "EXTERNAL" and self.hessian != "EXACT":

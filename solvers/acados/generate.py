@@ -163,6 +163,35 @@ def build_ocp(spec: dict):
     return ocp
 
 
+def _terminal_equalities(source: Path, ocp) -> None:
+    """Declare the terminal bounds with lbx_e = ubx_e as equalities (nbxe, idxbxe on stage N).
+
+    acados' template does so for stage 0 only; HPIPM's interior point treats a bound pair of
+    zero width that is not declared an equality as two inequalities and breaks down (NaN), as it
+    does on the terminal sets of Section V (ξ̃_N = 0). The generated source is patched where the
+    template sets stage 0's.
+    """
+    import numpy as np
+
+    lb, ub = np.asarray(ocp.constraints.lbx_e, float), np.asarray(ocp.constraints.ubx_e, float)
+    equal = [int(j) for j in np.nonzero((lb == ub) & (np.abs(lb) < INF))[0]] if lb.size else []
+    if not equal:
+        return
+    text = source.read_text()
+    dims_at = text.find("    nbxe[0] = ")
+    model_at = text.find('    free(idxbxe_0);\n')
+    if dims_at < 0 or model_at < 0:
+        raise SystemExit("cannot declare the terminal equalities: the generated solver's layout is not the expected one")
+    dims_line = f"    nbxe[N] = {len(equal)};\n"
+    values = ", ".join(str(j) for j in equal)
+    model_lines = (f"    int idxbxe_e[{len(equal)}] = {{{values}}};\n"
+                   '    ocp_nlp_constraints_model_set(nlp_config, nlp_dims, nlp_in, N, "idxbxe", idxbxe_e);\n')
+    model_at += len('    free(idxbxe_0);\n')
+    text = text[:model_at] + model_lines + text[model_at:]
+    text = text[:dims_at] + dims_line + text[dims_at:]
+    source.write_text(text)
+
+
 def main(spec_path: str, out_dir: str) -> None:
     spec = json.loads(Path(spec_path).read_text())
     out = Path(out_dir)
@@ -192,11 +221,12 @@ def main(spec_path: str, out_dir: str) -> None:
             os.chdir(cwd)
     t_gen = time.perf_counter() - t0
     code = Path(ocp.code_export_directory)
+    _terminal_equalities(code / f"acados_solver_{spec['name']}.c", ocp)
     make = os.environ.get("MAKE") or shutil.which("make") or "make"
     cc = os.environ.get("CC") or "gcc"
     env = dict(os.environ, CC=cc)
     run = dict(cwd=code, capture_output=True, text=True, timeout=600, env=env)
-    proc = subprocess.run([make, f"CC={cc}", "ocp_shared_lib"], **run)
+    proc = subprocess.run([make, f"-j{min(4, os.cpu_count() or 1)}", f"CC={cc}", "ocp_shared_lib"], **run)
     if proc.returncode != 0:
         raise SystemExit(f"make failed: {(proc.stderr or proc.stdout).strip().splitlines()[-1:]}")
     shim = out / "mompc_shim.c"  # written by the caller (solvers/acados/shim.py)

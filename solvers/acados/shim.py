@@ -15,6 +15,12 @@ SHIM_C = r"""
 #include <string.h>
 #include <math.h>
 #include <time.h>
+#include <stdio.h>
+#include <unistd.h>
+#include <fcntl.h>
+#ifdef __GLIBC__
+#include <stdio_ext.h>
+#endif
 #include "acados_c/ocp_nlp_interface.h"
 #include "acados_solver_MODEL.h"
 
@@ -26,9 +32,25 @@ typedef struct {
     ocp_nlp_out *out;
     ocp_nlp_solver *solver;
     void *opts;
-    int N, nx, nu, np, max_iter, rti;
+    int N, nx, nu, np, max_iter, rti, verbose;
     int *nlam;
 } mompc_handle;
+
+/* acados prints its failures ("QP solver returned error status …") with printf, which would
+   end up in the middle of the caller's stdout (JSON, CSV). Unless verbose, what a solve left
+   in C's stdout buffer is discarded: written to /dev/null, fd 1 restored. */
+static void mompc_discard_stdout(void) {
+#ifdef __GLIBC__
+    if (__fpending(stdout) == 0) return;
+#endif
+    int saved = dup(1), null = open("/dev/null", O_WRONLY);
+    if (saved < 0 || null < 0) { if (saved >= 0) close(saved); if (null >= 0) close(null); return; }
+    dup2(null, 1);
+    fflush(stdout);
+    dup2(saved, 1);
+    close(saved);
+    close(null);
+}
 
 static double mompc_now(void) {
     struct timespec ts;
@@ -36,7 +58,7 @@ static double mompc_now(void) {
     return (double) ts.tv_sec + 1e-9 * (double) ts.tv_nsec;
 }
 
-/* dims: N, nx, nu, np, max_iter, rti, then nlam_0 ... nlam_N */
+/* dims: N, nx, nu, np, max_iter, rti, then nlam_0 ... nlam_N, then verbose */
 void *mompc_create(int *dims) {
     mompc_handle *h = calloc(1, sizeof(mompc_handle));
     h->cap = MODEL_acados_create_capsule();
@@ -57,6 +79,7 @@ void *mompc_create(int *dims) {
     h->np = MACRO_NP;
     h->max_iter = dims[4];
     h->rti = dims[5];
+    h->verbose = dims[6 + MACRO_N + 1];
     h->nlam = calloc(h->N + 1, sizeof(int));
     for (int k = 0; k <= h->N; k++)
         h->nlam[k] = ocp_nlp_dims_get_from_attr(h->config, h->dims, h->out, k, "lam");
@@ -99,6 +122,7 @@ void mompc_unbind(void *buffers) { free(buffers); }
 int mompc_run(void *handle, void *buffers, double time_limit) {
     mompc_handle *h = handle;
     mompc_buffers *b = buffers;
+    if (!h->verbose) fflush(stdout);  /* what others left there is theirs: written out first */
     double t0 = mompc_now();
     int N = h->N, nx = h->nx, nu = h->nu, np = h->np;
     double *x = b->x, *u = b->u, *pi = b->pi, *lam = b->lam, *stats = b->stats;
@@ -140,6 +164,7 @@ int mompc_run(void *handle, void *buffers, double time_limit) {
         if (mompc_now() - t0 > time_limit) { status = 100; break; }
     }
     if (chunked) ocp_nlp_solver_opts_set(h->config, h->opts, "max_iter", &h->max_iter);
+    if (!h->verbose) mompc_discard_stdout();
     if (time_limit > 0 && status != 100 && mompc_now() - t0 > time_limit) status = 100;
     for (int k = 0; k <= N; k++) {
         ocp_nlp_out_get(h->config, h->dims, h->out, k, "x", x + k * nx);

@@ -39,7 +39,7 @@ from solvers.acados.shim import STAT_FIELDS
 from solvers.compiled import compile_function, per_ocp
 from solvers.result import SolveResult
 
-STATUS = {0: "success", 1: "nan_detected", 2: "max_iter", 3: "min_step", 4: "qp_failure", 5: "ready",
+STATUS = {-1: "acceptable", 0: "success", 1: "nan_detected", 2: "max_iter", 3: "min_step", 4: "qp_failure", 5: "ready",
           100: "timeout"}
 AUTO_SCALE = 100.0  # objective_scale = 0: σ = AUTO_SCALE / the largest weight (10 … 1000 all converge here)
 _S = {name: i for i, name in enumerate(STAT_FIELDS)}
@@ -93,15 +93,16 @@ class _Terms:
 class _Native:
     """One generated solver loaded in this process, with its bound buffers and index maps."""
 
-    def __init__(self, library: Path, spec: dict, ocp: OCP, mode: str) -> None:
+    def __init__(self, library: Path, spec: dict, ocp: OCP, mode: str, verbose: bool = False) -> None:
         self.library = ctypes.CDLL(str(library), mode=ctypes.RTLD_LOCAL)
         N, nx, nu, npar = ocp.N, ocp.nx, ocp.nu, ocp.np_stage
         self.bounded = tuple(spec["bounded"])
         nb = len(self.bounded)
         self.N, self.nx, self.nu, self.nxa, self.nb = N, nx, nu, nx + nb, nb
-        dims = np.zeros(6 + N + 1, dtype=np.int32)
+        dims = np.zeros(6 + N + 2, dtype=np.int32)
         dims[4] = spec["options"]["max_iter"]
         dims[5] = mode == "rti"
+        dims[-1] = verbose
         lib = self.library
         lib.mompc_create.restype = ctypes.c_void_p
         lib.mompc_create.argtypes = [ctypes.c_void_p]
@@ -116,7 +117,7 @@ class _Native:
         self.buffers = None
         if not self.handle:
             raise RuntimeError("acados could not create the solver")
-        nlam = dims[6:].astype(int)
+        nlam = dims[6:-1].astype(int)
         no = len(ocp.objectives)
         nr = [o.stage_weight.shape[1] for o in ocp.objectives]
         nrN = [len(o.terminal_weight) for o in ocp.objectives]
@@ -220,6 +221,7 @@ class AcadosSolver:
         self.options = options.as_dict()
         self.time_limit = float(self.options.get("time_limit", 0.0))
         self.objective_scale = float(self.options["objective_scale"])
+        self.acceptable_tol = float(self.options["acceptable_tol"])
         self._compiled = {k: self.options[k] for k in COMPILED}
         self._compiled["mode"] = mode
         self._key = ("acados", mode, tuple(sorted(self._compiled.items())))
@@ -239,7 +241,7 @@ class AcadosSolver:
         try:
             install.load()
             library, spec, _ = build.solver_library(ocp, bounded, self._compiled)
-            return _Native(library, spec, ocp, self.mode)
+            return _Native(library, spec, ocp, self.mode, bool(self.options["verbose"]))
         except install.AcadosUnavailable as exc:
             return _Failed(f"unavailable: {exc}")
         except (build.BuildError, OSError, RuntimeError) as exc:
@@ -279,6 +281,7 @@ class AcadosSolver:
             deltas = [sigma * d for _, d in scal.bounds]
             n.ubN[-nb:] = deltas
             n.lbN[-nb:] = -np.abs(deltas)  # J_j ≥ −|δ_j|: never active (a far bound stalls HPIPM)
+        s = n.stats
         warm = guess.lam_dyn is not None
         lam = n.lam
         lam[:] = 0.0
@@ -299,8 +302,9 @@ class AcadosSolver:
         else:
             n.pi[:] = 0.0
         code = n.run(n.handle, n.buffers, self.time_limit)
+        if code == 2 and self.mode == "sqp" and max(s[7], s[8], s[9], s[10]) <= self.acceptable_tol:
+            code = -1  # the iteration limit, at residuals within acceptable_tol: a success
         # Read back.
-        s = n.stats
         t.Z[:] = x[:, :nx]
         np.multiply(n.u, n.D, out=t.U)
         t.P[:] = P
@@ -316,7 +320,7 @@ class AcadosSolver:
             lam_z[n.z_rows, n.z_cols] = m[N * n.nu + nx : N * n.nu + nx + n.nz]
         nu = m[len(m) - nb :] * sigma if nb else np.zeros(0)
         finite = math.isfinite(t.J.sum())
-        if code == 0 and not finite:
+        if code <= 0 and not finite:
             code = 1
         elapsed = time.perf_counter() - started
         solver_s = float(s[2])
@@ -330,7 +334,7 @@ class AcadosSolver:
             stats["build_s"] = build_s
         J = t.J.copy()
         return SolveResult(
-            self.name, STATUS.get(code, f"status {code}"), code == 0, t.Z.copy(), t.U.copy(), J,
+            self.name, STATUS.get(code, f"status {code}"), code <= 0, t.Z.copy(), t.U.copy(), J,
             float(np.dot(scal.weights, J)), int(s[1]) if self.mode == "sqp" else 1, elapsed,
             lam_dyn, m[: N * n.nu].reshape(N, n.nu), lam_z, nu, stats,
         )
