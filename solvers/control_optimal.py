@@ -92,6 +92,12 @@ class _Functions:
         self.dt = getattr(ocp, "dt", None)  # the OCP carries no dt: h is already the sampled map
 
 
+def _io(fun: ca.Function) -> tuple[list, list]:
+    """Symbolic inputs and outputs of a CasADi function, for Compiled."""
+    args = [ca.SX.sym(f"a{i}", fun.size1_in(i), fun.size2_in(i)) for i in range(fun.n_in())]
+    return args, fun.call(args)
+
+
 class ControlOptimalSolver:
     def __init__(self, name: str, options: ControlOptimalOptions) -> None:
         self.name = name
@@ -165,6 +171,11 @@ class ControlOptimalSolver:
             terminal_constraints.append(NonlinearConstraint(lambda x, u: x[:nx][eq_N], f.lbN[eq_N], f.ubN[eq_N]))
         if ineq_N.any():
             terminal_constraints.append(NonlinearConstraint(lambda x, u: x[:nx][ineq_N], f.lbN[ineq_N], f.ubN[ineq_N]))
+        g = getattr(ocp, "terminal_inequality", None)
+        if g is not None:  # g_N(z_N, p_N) ≤ 0
+            gN = Compiled("co_terminal_inequality", *_io(g))
+            terminal_constraints.append(NonlinearConstraint(lambda x, u: gN(x[:nx], P[N])[0].ravel(),
+                                                            -np.inf, np.zeros(g.size1_out(0))))
         if nq:  # J_j = q_j,N + V_j(z_N, p_N) ≤ δ_j, last (ν is read from the last multipliers)
             def objective_bounds(x, u):
                 V = f.terminal(x[:nx], P[N])[0].ravel()
@@ -202,6 +213,10 @@ class ControlOptimalSolver:
                                        time.perf_counter() - started)
         elapsed = time.perf_counter() - started
         U = np.asarray(res.inputs, dtype=float).reshape(nu, N + 1)[:, :N].T.copy()
+        # SLSQP holds the input constraints to its tolerance (a violation of ~1e-8 relative): the plan is clipped
+        # to the box, and Z rolled out from it.
+        bound_violation = float(np.max(np.maximum(U - f.ubu, f.lbu - U), initial=0.0))
+        U = np.clip(U, f.lbu, f.ubu)
         Z = ocp.rollout(x0, U)
         J = ocp.evaluate(Z, U, P)
         finite_ok = bool(np.all(np.isfinite(U)) and np.all(np.isfinite(J)))
@@ -216,6 +231,7 @@ class ControlOptimalSolver:
             "cost_evaluations": float(res.problem.cost_evaluations),
             "constraint_evaluations": float(res.problem.constraint_evaluations + res.problem.eqconst_evaluations),
             "simulations": float(res.problem.system_simulations),
+            "bound_violation": bound_violation,
         }
         return SolveResult(
             solver=self.name, status=status, success=bool(res.success) and finite_ok and not timed_out[0],
@@ -230,14 +246,19 @@ STATS = {
     "cost_evaluations": Stat("–", "python-control's cost function calls (finite differences included)"),
     "constraint_evaluations": Stat("–", "python-control's constraint function calls (inequality and equality)"),
     "simulations": Stat("–", "rollouts of the system (python-control's input_output_response)"),
+    "bound_violation": Stat("–", "largest violation of the input box by SLSQP's answer, clipped before it is returned"),
 }
+
+CAPABILITIES = {"objective_bounds": True, "state_bounds": True, "multipliers": False, "rti": False}
+if "terminal_inequality" in Capabilities.__dataclass_fields__:  # g_N ≤ 0: a terminal NonlinearConstraint
+    CAPABILITIES["terminal_inequality"] = True
 
 register(Backend(
     name="control-optimal",
     method="python-control optimal.solve_ocp: single shooting, scipy SLSQP, finite-difference derivatives",
     options=ControlOptimalOptions,
     factory=ControlOptimalSolver,
-    capabilities=Capabilities(objective_bounds=True, state_bounds=True, multipliers=False, rti=False),
+    capabilities=Capabilities(**CAPABILITIES),
     agreement_tol=1e-4,
     requires=("control",),
     stats=STATS,

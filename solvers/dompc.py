@@ -138,7 +138,14 @@ class _Built:
             mpc.terminal_bounds["upper", "z"] = ubN
             tvp = mpc.get_tvp_template()
             mpc.set_tvp_fun(lambda t: tvp)
-            mpc.setup()
+            mpc.prepare_nlp()  # mpc.setup() in two halves, to add the terminal inequality (do-mpc's documented way)
+            g = getattr(ocp, "terminal_inequality", None)
+            self.ng = 0 if g is None else g.size1_out(0)
+            if g is not None:  # g_N(z_N, p_N) ≤ 0, a terminal set that is not a box
+                mpc.nlp_cons.append(g(mpc.opt_x["_x", N, 0, -1][:nx], mpc.opt_p["_tvp", N, "p"]))
+                mpc.nlp_cons_lb.append(np.full(self.ng, -np.inf))
+                mpc.nlp_cons_ub.append(np.zeros(self.ng))
+            mpc.create_nlp()
         self.mpc, self.tvp = mpc, tvp
 
         # Flat indices into do-mpc's structures (opt_x: all states, then all inputs; tvp per stage).
@@ -147,7 +154,7 @@ class _Built:
         self.iu = np.array([ox.f["_u", k, 0] for k in range(N)], dtype=int)  # (N, nu)
         self.n_opt_x = ox.shape[0]
         self.n_g = mpc.n_opt_lagr
-        assert self.n_g == (N + 1) * (nx + nq), "unexpected do-mpc constraint layout"
+        assert self.n_g == (N + 1) * (nx + nq) + self.ng, "unexpected do-mpc constraint layout"
         self.tp = np.array([tvp.f["_tvp", k, "p"] for k in range(N + 1)], dtype=int)
         self.tc = np.array([tvp.f["_tvp", k, "c"] for k in range(N + 1)], dtype=int)
         tv = np.zeros(tvp.shape[0])
@@ -270,7 +277,7 @@ class DoMpcSolver:
             lam_g[0, nx:] = -nu0
             lam_g[1:, nx:] = nu0
             mpc.lam_x_num = ca.DM(lam_x)
-            mpc.lam_g_num = ca.DM(lam_g.ravel())
+            mpc.lam_g_num = ca.DM(np.concatenate([lam_g.ravel(), np.zeros(b.ng)]))
         mpc.flags["initial_run"] = warm  # do-mpc passes lam_x_num/lam_g_num only after a first run
         mpc.flags["set_initial_guess"] = True  # opt_x_num holds the guess (else do-mpc warns and sleeps)
         mpc.reset_history()  # its data log: cleared, not grown over a closed loop
@@ -283,7 +290,7 @@ class DoMpcSolver:
                                        time.perf_counter() - start)
         w = np.asarray(mpc.opt_x_num.master).ravel()
         lx = np.asarray(mpc.lam_x_num).ravel()
-        lg = np.asarray(mpc.lam_g_num).ravel().reshape(N + 1, nx + nq)
+        lg = np.asarray(mpc.lam_g_num).ravel()[: (N + 1) * (nx + nq)].reshape(N + 1, nx + nq)
         elapsed = time.perf_counter() - start
         stats = mpc.solver_stats
         X = w[b.ix]
@@ -318,12 +325,16 @@ STATS = {
     "build_s": Stat("s", "time building the do-mpc model, MPC and its nlpsol (first solve of a problem only)"),
 }
 
+CAPABILITIES = {"objective_bounds": True, "state_bounds": True, "multipliers": True, "rti": False}
+if "terminal_inequality" in Capabilities.__dataclass_fields__:  # g_N ≤ 0: imposed (its multipliers not reported)
+    CAPABILITIES["terminal_inequality"] = True
+
 register(Backend(
     name="do-mpc",
     method="do-mpc MPC (discrete model, tvp per stage) on IPOPT (CasADi nlpsol), multiple shooting, exact Hessian",
     options=DoMpcOptions,
     factory=DoMpcSolver,
-    capabilities=Capabilities(objective_bounds=True, state_bounds=True, multipliers=True, rti=False),
+    capabilities=Capabilities(**CAPABILITIES),
     agreement_tol=1e-6,
     requires=("do_mpc",),
     stats=STATS,

@@ -177,12 +177,17 @@ def step_figures(rows: list[dict], dt: float) -> dict:
     return figures
 
 
+def _cpu() -> float:
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 def execute(task: dict) -> dict:
     """One run: never raises; the result's ``status`` says how it ended."""
     pin_threads()
     started = time.time()
     t0 = time.perf_counter()
-    c0 = time.process_time()
+    c0 = _cpu()
     result: dict[str, Any] = {"run_key": task["run_key"], "worker": worker_id(), "started_at": started,
                               "rows": None, "status": "error", "message": ""}
     try:
@@ -192,7 +197,7 @@ def execute(task: dict) -> dict:
     except Exception as exc:  # noqa: BLE001 - a run that cannot run is a recorded outcome
         result.update(status="error", message=f"{type(exc).__name__}: {exc}".splitlines()[0][:500])
     result["wall_s"] = time.perf_counter() - t0
-    result["cpu_s"] = time.process_time() - c0  # this process's CPU time: less sensitive to a shared machine
+    result["cpu_s"] = _cpu() - c0  # CPU time of this process and its children (a C compiler): less load-sensitive
     result["finished_at"] = time.time()
     return result
 
