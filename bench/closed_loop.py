@@ -55,7 +55,8 @@ class ClosedLoopLog:
             "scenario": sc.name, "solver": self.solver,
             "formulation": sc.formulation, "conventions": sc.conventions_name,
             "switches": {k: getattr(sc.conventions, k)
-                         for k in ("integrator", "input_reference", "stage_range", "speed_reference", "path_dynamics")},
+                         for k in ("integrator", "input_reference", "feedforward", "stage_range", "speed_reference",
+                                   "path_dynamics")},
             "beta": sc.beta if sc.formulation == "ws" and sc.alpha is None else None,
             "alpha": sc.alpha, "u_ref": sc.u_ref, "force_max": list(sc.force_max),
             # Bounds of the `vs` column, the path input (v_s, or s̈ under (39)).
@@ -65,7 +66,8 @@ class ClosedLoopLog:
             "vehicle": asdict(sc.vehicle),
             "coordinates": sc.coordinates,  # Section V (docs/section5.md)
             **({"terminal": sc.terminal, "alpha_rule": sc.alpha_rule, "epsilon_rule": sc.epsilon_rule,
-                "q_eps": sc.q_eps} if sc.coordinates == "error" else {}),
+                "q_eps": sc.q_eps, "Q_eps": sc.Q_eps, "epsilon_max": sc.epsilon_max, "epsilon_offset": sc.epsilon_offset}
+               if sc.coordinates == "error" else {}),
         }
 
     def path_errors(self) -> np.ndarray:

@@ -71,16 +71,9 @@ class MOMPCController:
         return previous.shifted()
 
     def _solve(self, z0: np.ndarray, P: np.ndarray, scal: Scalarization, guess: Guess) -> SolveResult:
-        """One backend call; an exception inside the backend becomes a failure status.
-
-        An OCP with a terminal inequality (``terminal = "lqr"``) goes only to a backend whose
-        record declares it can impose one (``Capabilities.terminal_inequality``); any other
-        gets "unsupported: terminal inequality" here rather than a solve that ignores it.
-        """
-        ocp = self.problem.ocp
-        if ocp.terminal_inequality is not None and not _takes_terminal_inequality(self.solver):
-            return SolveResult.failure(self.solver.name, ocp, guess, "unsupported: terminal inequality")
-        return guarded_solve(self.solver, ocp, z0, P, scal, guess)
+        """One backend call: an exception inside the backend, or a problem outside its record's
+        capabilities (e.g. a terminal inequality), becomes a failure status (solvers.guarded_solve)."""
+        return guarded_solve(self.solver, self.problem.ocp, z0, P, scal, guess)
 
     def decide(self, xi: np.ndarray, vs_prev: float, s_r0: float) -> Decision:
         """Solve the MOMPC problem at state ξ; s_r0 starts the speed reference."""
@@ -263,19 +256,6 @@ class MOMPCController:
         d = self._finish(r, P, stages, J1_star=J1_star, delta=delta, controller=ctrl)
         self._last_step = (z0.copy(), d.omega.copy())
         return d
-
-
-def _takes_terminal_inequality(solver: Solver) -> bool:
-    """Whether the solver's backend record declares ``terminal_inequality`` (a solver of no registered
-    backend, e.g. a test double, is trusted)."""
-    from problems.errors import ScenarioError
-    from solvers import backend
-
-    try:
-        record = backend(solver.name)
-    except ScenarioError:
-        return True
-    return bool(getattr(record.capabilities, "terminal_inequality", False))
 
 
 ALPHA_BISECTIONS = 5  # (28): halvings of [α*₋₁, α_d]; α* is then within |α_d − α*₋₁|/32 of the boundary

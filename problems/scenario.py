@@ -178,11 +178,11 @@ def parse_scenario(data: dict, name: str = "scenario") -> Scenario:
     if "state" not in initial:
         raise ScenarioError("initial.state", "required (6 numbers: x, y, psi, u, v, r)")
     state = vector("initial.state", initial["state"], 6)
-    for name, value, limit, unit in (("u", state[3], MAX_INITIAL_SPEED, "m/s"), ("v", state[4], MAX_INITIAL_SPEED, "m/s"),
-                                     ("r", state[5], MAX_INITIAL_YAW_RATE, "rad/s")):
+    for entry, value, limit, unit in (("u", state[3], MAX_INITIAL_SPEED, "m/s"), ("v", state[4], MAX_INITIAL_SPEED, "m/s"),
+                                      ("r", state[5], MAX_INITIAL_YAW_RATE, "rad/s")):
         if abs(value) > limit:
-            raise ScenarioError("initial.state", f"{name} = {value:g} {unit} is outside the model's range "
-                                                 f"(|{name}| <= {limit:g} {unit})")
+            raise ScenarioError("initial.state", f"{entry} = {value:g} {unit} is outside the model's range "
+                                                 f"(|{entry}| <= {limit:g} {unit})")
     initial_s = number("initial.s", initial.get("s", 0.0))
     initial_sdot = number("initial.sdot", initial.get("sdot", 0.0))
     if "sdot" in initial and conventions.path_dynamics != "second-order":

@@ -464,8 +464,8 @@ def write_study_report(folder: str | Path, out: str | Path | None = None,
         tables["same_answer"] = same
     for name, df in tables.items():
         _atomic(out / "tables" / f"{name}.csv", df.to_csv(index=False))
-    summary = {"study": study.name, "runs": int(len(runs)), "planned_runs": len(study.manifest["run_keys"]),
-               "verdict": lines,
+    summary = {"verdict": lines, "study": study.name, "runs": int(len(runs)),
+               "planned_runs": len(study.manifest["run_keys"]),
                "statuses": {s: {k: int(v) for k, v in g["status"].value_counts().items()}
                             for s, g in runs.groupby("solver", sort=False)},
                "recommendations": _records(recs[recs["family"] == "all"]) if len(recs) else [],

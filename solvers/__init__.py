@@ -20,8 +20,16 @@ from solvers.result import SolveResult
 
 def guarded_solve(solver: Solver, ocp: OCP, x0: np.ndarray, P: np.ndarray, scal: Scalarization,
                   guess: Guess) -> SolveResult:
-    """``solver.solve``, with an exception inside the backend (a bug) returned as a failure status."""
+    """``solver.solve``, with an exception inside the backend (a bug) returned as a failure status.
+
+    A problem outside the capabilities its backend record declares gets ``unsupported: <what>``
+    without a call (a solver of no registered backend, e.g. a test double, is called as it is).
+    """
     started = time.perf_counter()
+    record = backends().get(getattr(solver, "name", ""))
+    why = record.capabilities.unsupported(ocp, scal) if record is not None else None
+    if why is not None:
+        return SolveResult.failure(solver.name, ocp, guess, why)
     try:
         return solver.solve(ocp, x0, P, scal, guess)
     except Exception as exc:  # noqa: BLE001 - a backend's bug is a recorded outcome, never a crash of the run

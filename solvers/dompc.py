@@ -263,10 +263,10 @@ class DoMpcSolver:
         if warm:
             nu0 = guess.nu if guess.nu is not None and len(guess.nu) == nq else np.zeros(nq)
             lam_x = np.zeros(b.n_opt_x)
-            lz = np.array(guess.lam_z, dtype=float)
+            lz = np.zeros((N + 1, nx)) if guess.lam_z is None else np.array(guess.lam_z, dtype=float)
             lz[0] = 0.0  # z_0 is free in do-mpc (fixed by a constraint)
             lam_x[b.ix[:, :nx]] = lz
-            lam_x[b.iu] = guess.lam_u
+            lam_x[b.iu] = 0.0 if guess.lam_u is None else guess.lam_u
             if nq:
                 lam_x[b.ix[N, nx:]] = nu0
             lam_g = np.zeros((N + 1, nx + nq))

@@ -49,6 +49,18 @@ class Capabilities:
     state_bounds: bool = True  # lbx ≤ z_k ≤ ubx, terminal sets (Section V, path dynamics (39))
     multipliers: bool = True  # lam_dyn, lam_u, lam_z and ν of the solution
     rti: bool = False  # a real-time-iteration mode (a variant)
+    terminal_inequality: bool = False  # OCP.terminal_inequality g(z_N, p_N) ≤ 0 (terminal = "lqr")
+
+    def unsupported(self, ocp: OCP, scal: Scalarization) -> str | None:
+        """The ``unsupported: <what>`` status of a problem outside these capabilities, or None."""
+        lbx, ubx = ocp.state_bounds()
+        if scal.bounds and not self.objective_bounds:
+            return "unsupported: objective bounds"
+        if not self.state_bounds and (np.any(np.isfinite(lbx)) or np.any(np.isfinite(ubx))):
+            return "unsupported: state bounds"
+        if ocp.terminal_inequality is not None and not self.terminal_inequality:
+            return "unsupported: terminal inequality"
+        return None
 
 
 @dataclass(frozen=True)

@@ -103,8 +103,8 @@ def test_reproduce_writes_claims_figures_and_report(tmp_path):
     out = tmp_path / "repro"
     assert main(["reproduce", "--out", str(out), "--duration", "2"]) == 0
     claims = (out / "claims.csv").read_text().splitlines()
-    assert len(claims) == 1 + 2 * 10
-    assert claims[0] == "solver,claim,conventions,measured,criterion,holds"
+    assert len(claims) == 1 + 40  # the claims under paper, authors, authors with the full feed-forward, Section V
+    assert claims[0] == "solver,claim,conventions,variant,measured,criterion,holds"
     report = (out / "REPRODUCTION.md").read_text()
     assert report.count("![") == 16
     for line in report.splitlines():

@@ -40,7 +40,7 @@ def _agrees(pb, z0, P, scal, r, ref):
     assert set(r.stats) == set(RECORD.stats)
 
 
-@pytest.mark.parametrize("name", ["paper-ws", "paper-lo", "waypoints-ws"])
+@pytest.mark.parametrize("name", ["paper-ws", "paper-lo", "circle-ws"])
 def test_single_solves_agree_with_ipopt(name):
     pb = problem_for(name, horizon=N_SHORT)
     z0, P, cold = pb.start()
@@ -103,7 +103,7 @@ def test_record():
     caps = RECORD.capabilities
     assert caps.objective_bounds and caps.state_bounds and not caps.multipliers and not caps.rti
     assert RECORD.compare_steps is not None and 0 < RECORD.compare_steps <= 20
-    assert set(RECORD.stats) == {"cost_evaluations", "constraint_evaluations", "simulations"}
+    assert set(RECORD.stats) == {"cost_evaluations", "constraint_evaluations", "simulations", "bound_violation"}
     assert RECORD.options.has("time_limit") and not RECORD.options.has("tol")  # ftol is SLSQP's, absolute
 
 

@@ -50,7 +50,9 @@ def test_paper_convention_objectives_match_the_contract():
 
 
 def test_authors_convention_objectives_match_the_contract():
-    pb = problem_for("authors-lo")
+    """With the full feed-forward (37) as ω_ref (the `code` one is checked in test_authors_conventions)."""
+    base = problem_for("authors-lo")
+    pb = problem_for("authors-lo", conventions=replace(base.scenario.conventions, feedforward="full"))
     W, N = pb.scenario.weights, pb.ocp.N
     z0, U, Z, P = _random_plan(pb)
     ref, ff = _reference_functions(pb)

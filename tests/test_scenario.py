@@ -95,3 +95,10 @@ def test_missing_path_and_state():
     with pytest.raises(ScenarioError) as err:
         parse_scenario({"path": {"type": "line"}})
     assert err.value.field == "initial.state"
+
+
+def test_scenario_keeps_its_name():
+    from problems.scenario import load_builtin
+
+    assert parse_scenario({k: dict(v) for k, v in BASE.items()}, name="mine").name == "mine"
+    assert load_builtin("authors-lo-section5").name == "authors-lo-section5"

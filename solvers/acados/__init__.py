@@ -14,15 +14,19 @@ HPIPM after full condensing.
 * solvers/acados/shim.py: the C entry point, one call per solve;
 * solvers/acados/solver.py: the backend's ``solve``.
 
-Process conflict: acados' libhpipm.so and CasADi's hpipm plugin share a SONAME, and the
-second one loaded in a process binds to the first and crashes. Both records declare
-``process_conflicts=("libhpipm",)``; acados refuses to load (status ``unavailable:
-process conflict: …``) where CasADi's hpipm is already loaded, and a process that has
-loaded acados must not load CasADi's hpipm plugin afterwards.
+Process conflict: acados' libhpipm.so and CasADi's hpipm plugin share a SONAME (and differ in
+version): the second one loaded in a process binds to the first, and libacados.so fails to
+load or CasADi's plugin crashes. On Linux the install gives acados' copy a SONAME of its own
+(libhpipa.so, patched in the ELF string table; solvers/acados/install.py) and the libraries are
+loaded RTLD_LOCAL, so both live in one process in either order (tests/test_acados.py) and the
+records declare no conflict. Elsewhere they declare ``process_conflicts=("libhpipm",)`` and
+acados refuses to load (status ``unavailable: process conflict: …``) where CasADi's hpipm is
+already loaded.
 """
 
 from __future__ import annotations
 
+import platform
 from dataclasses import dataclass
 
 from problems.errors import ScenarioError
@@ -140,6 +144,8 @@ STATS = {
                                "4 QP failure; 100: the time limit)"),
     "acados_calls": Stat("–", "calls into acados (1; one per iteration under a time limit)"),
 }
+# Linux: acados' libhpipm gets a SONAME of its own at install (solvers/acados/install.py), no clash.
+PROCESS_CONFLICTS = () if platform.system() == "Linux" else ("libhpipm",)
 CAPABILITIES = Capabilities(objective_bounds=True, state_bounds=True, multipliers=True, rti=False)
 
 register(Backend(
@@ -151,7 +157,7 @@ register(Backend(
     agreement_tol=1e-6,
     unavailable=install.unavailable,
     stats=STATS,
-    process_conflicts=("libhpipm",),
+    process_conflicts=PROCESS_CONFLICTS,
 ))
 
 register(Backend(
@@ -164,5 +170,5 @@ register(Backend(
     approximate="one Gauss-Newton SQP iteration per step from the shifted plan: not a converged solve",
     unavailable=install.unavailable,
     stats=STATS,
-    process_conflicts=("libhpipm",),
+    process_conflicts=PROCESS_CONFLICTS,
 ))

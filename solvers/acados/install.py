@@ -34,6 +34,7 @@ import fcntl
 import os
 import platform
 import shutil
+import struct
 import subprocess
 import sys
 import tempfile
@@ -169,10 +170,69 @@ def _pip_install(target: Path, digest: str) -> None:
         missing = [str(p.relative_to(pkg)) for p in expected if not p.exists()]
         if missing:
             raise AcadosUnavailable(f"{PACKAGE}=={VERSION} lacks {', '.join(missing)}")
-        (pkg / "INSTALLED").write_text(f"{PACKAGE}=={VERSION} sha256:{digest}\n")
+        patched = _separate_hpipm(pkg / "acados" / "install" / "lib")
+        (pkg / "INSTALLED").write_text(f"{PACKAGE}=={VERSION} sha256:{digest}\n" + (f"{PATCHED}\n" if patched else ""))
         os.rename(pkg, target)  # atomic: the folder exists only complete
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+PATCHED = "libhpipm.so: SONAME libhpipa.so (libacados.so needs libhpipa.so)"
+OWN_HPIPM = b"libhpipa.so"  # as long as b"libhpipm.so": the ELF string tables are patched in place
+
+
+def _dynstr(data: bytes) -> tuple[int, int] | None:
+    """(offset, size) of the .dynstr section of a little-endian ELF64 file, or None."""
+    if data[:4] != b"\x7fELF" or data[4] != 2 or data[5] != 1:
+        return None
+    shoff, = struct.unpack_from("<Q", data, 0x28)
+    shentsize, shnum, shstrndx = struct.unpack_from("<HHH", data, 0x3A)
+    sections = [struct.unpack_from("<IIQQQQIIQQ", data, shoff + i * shentsize) for i in range(shnum)]
+    names = sections[shstrndx][4]
+    for sec in sections:
+        start = names + sec[0]
+        if data[start : data.index(0, start)] == b".dynstr":
+            return sec[4], sec[5]
+    return None
+
+
+def _patch_dynstr(path: Path, old: bytes, new: bytes) -> int:
+    data = bytearray(path.read_bytes())
+    where = _dynstr(bytes(data))
+    if where is None:
+        return 0
+    off, size = where
+    table = bytes(data[off : off + size])
+    count = table.count(old + b"\0")
+    data[off : off + size] = table.replace(old + b"\0", new + b"\0")
+    path.write_bytes(bytes(data))
+    return count
+
+
+def _separate_hpipm(lib: Path) -> bool:
+    """Give acados' libhpipm its own SONAME, so it and CasADi's hpipm plugin can live in one process.
+
+    Both are called libhpipm.so (SONAME) and differ in version: loaded second, either one binds to
+    the other's (acados' libacados.so then fails to load, CasADi's plugin crashes). Renaming the
+    SONAME of acados' copy to libhpipa.so, and libacados.so's dependency with it, makes them two
+    libraries; loaded RTLD_LOCAL (:func:`load`), each library binds to its own. ELF (Linux) only;
+    elsewhere the record declares the conflict and :func:`load` refuses next to CasADi's hpipm.
+    """
+    if platform.system() != "Linux":
+        return False
+    hpipm, acados = lib / "libhpipm.so", lib / "libacados.so"
+    if _patch_dynstr(hpipm, b"libhpipm.so", OWN_HPIPM) != 1 or _patch_dynstr(acados, b"libhpipm.so", OWN_HPIPM) != 1:
+        raise AcadosUnavailable("could not give acados' libhpipm a SONAME of its own")
+    (lib / OWN_HPIPM.decode()).symlink_to(hpipm.name)
+    return True
+
+
+def separated() -> bool:
+    """Whether the installed acados' libhpipm has its own SONAME (no clash with CasADi's)."""
+    try:
+        return PATCHED in (home() / "INSTALLED").read_text()
+    except OSError:
+        return False
 
 
 def importlib_find(name: str):
@@ -248,23 +308,26 @@ _LOADED: dict[str, list] = {}
 def load() -> Path:
     """Install (first use), then load the native libraries into this process; the install folder.
 
-    Loading is refused (AcadosUnavailable) where another libhpipm is already loaded: two
-    libraries of one SONAME cannot live in one process (the second binds to the first and
-    crashes), so such a process must leave acados to a worker process of its own.
+    Where acados' libhpipm kept its SONAME (not Linux: :func:`_separate_hpipm`), loading is
+    refused (AcadosUnavailable) when another libhpipm is already loaded: two libraries of one
+    SONAME cannot live in one process (the second binds to the first and crashes), so such a
+    process must leave acados to a worker process of its own.
     """
     reason = unavailable()
     if reason is not None:
         raise AcadosUnavailable(reason.removeprefix("unavailable: "))
     key = str(home())
     if key not in _LOADED:
-        clash = conflicting_libraries()
+        clash = [] if separated() else conflicting_libraries()
         if clash:
             raise AcadosUnavailable("process conflict: another libhpipm is loaded in this process "
                                     f"({', '.join(os.path.basename(c) for c in clash)}); run acados in a process of its own")
         import casadi
 
         real = casadi.__file__
-        _LOADED[key] = [ctypes.CDLL(str(p), mode=ctypes.RTLD_GLOBAL) for p in library_paths()]
+        # RTLD_LOCAL: acados' BLASFEO and HPIPM stay out of the global scope, where CasADi's plugins
+        # (their own BLASFEO and HPIPM, same symbol names) would otherwise bind to them.
+        _LOADED[key] = [ctypes.CDLL(str(p), mode=ctypes.RTLD_LOCAL) for p in library_paths()]
         if casadi.__file__ != real:
             raise AcadosUnavailable(f"casadi was replaced ({casadi.__file__})")
     return home()

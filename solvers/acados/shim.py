@@ -18,11 +18,12 @@ SHIM_C = r"""
 #include <stdio.h>
 #include <unistd.h>
 #include <fcntl.h>
-#ifdef __GLIBC__
-#include <stdio_ext.h>
-#endif
 #include "acados_c/ocp_nlp_interface.h"
 #include "acados_solver_MODEL.h"
+
+#ifndef MOMPC_CHUNK
+#define MOMPC_CHUNK 2  /* SQP iterations per acados call under a time limit */
+#endif
 
 typedef struct {
     MODEL_solver_capsule *cap;
@@ -37,19 +38,24 @@ typedef struct {
 } mompc_handle;
 
 /* acados prints its failures ("QP solver returned error status …") with printf, which would
-   end up in the middle of the caller's stdout (JSON, CSV). Unless verbose, what a solve left
-   in C's stdout buffer is discarded: written to /dev/null, fd 1 restored. */
-static void mompc_discard_stdout(void) {
-#ifdef __GLIBC__
-    if (__fpending(stdout) == 0) return;
-#endif
-    int saved = dup(1), null = open("/dev/null", O_WRONLY);
-    if (saved < 0 || null < 0) { if (saved >= 0) close(saved); if (null >= 0) close(null); return; }
-    dup2(null, 1);
+   land in the middle of the caller's stdout (JSON, CSV; and C's stdout is unbuffered under
+   PYTHONUNBUFFERED). Unless verbose, fd 1 points at /dev/null while acados runs. */
+static int mompc_null = -1;
+
+static int mompc_mute(void) {
+    fflush(stdout);
+    if (mompc_null < 0) mompc_null = open("/dev/null", O_WRONLY | O_CLOEXEC);
+    if (mompc_null < 0) return -1;
+    int saved = dup(1);
+    if (saved >= 0) dup2(mompc_null, 1);
+    return saved;
+}
+
+static void mompc_unmute(int saved) {
+    if (saved < 0) return;
     fflush(stdout);
     dup2(saved, 1);
     close(saved);
-    close(null);
 }
 
 static double mompc_now(void) {
@@ -122,7 +128,6 @@ void mompc_unbind(void *buffers) { free(buffers); }
 int mompc_run(void *handle, void *buffers, double time_limit) {
     mompc_handle *h = handle;
     mompc_buffers *b = buffers;
-    if (!h->verbose) fflush(stdout);  /* what others left there is theirs: written out first */
     double t0 = mompc_now();
     int N = h->N, nx = h->nx, nu = h->nu, np = h->np;
     double *x = b->x, *u = b->u, *pi = b->pi, *lam = b->lam, *stats = b->stats;
@@ -147,9 +152,10 @@ int mompc_run(void *handle, void *buffers, double time_limit) {
     double tot = 0, lin = 0, qp = 0, qpc = 0, reg = 0, v;
     int chunked = time_limit > 0 && !h->rti;
     if (chunked) {
-        int one = 1;
-        ocp_nlp_solver_opts_set(h->config, h->opts, "max_iter", &one);
+        int chunk = MOMPC_CHUNK;
+        ocp_nlp_solver_opts_set(h->config, h->opts, "max_iter", &chunk);
     }
+    int muted = h->verbose ? -1 : mompc_mute();
     for (;;) {
         status = MODEL_acados_solve(h->cap);
         calls++;
@@ -164,7 +170,7 @@ int mompc_run(void *handle, void *buffers, double time_limit) {
         if (mompc_now() - t0 > time_limit) { status = 100; break; }
     }
     if (chunked) ocp_nlp_solver_opts_set(h->config, h->opts, "max_iter", &h->max_iter);
-    if (!h->verbose) mompc_discard_stdout();
+    mompc_unmute(muted);
     if (time_limit > 0 && status != 100 && mompc_now() - t0 > time_limit) status = 100;
     for (int k = 0; k <= N; k++) {
         ocp_nlp_out_get(h->config, h->dims, h->out, k, "x", x + k * nx);
