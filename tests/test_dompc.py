@@ -133,3 +133,18 @@ def test_cli_json_is_clean():
     out = json.loads(proc.stdout)
     assert out["solver"] == "do-mpc" and out["success"]
     assert "Warning" not in proc.stderr and "warn" not in proc.stderr
+
+
+def test_terminal_inequality_is_imposed():
+    """terminal = "lqr": g_N(z_N, p_N) ≤ 0 added to do-mpc's NLP (prepare_nlp, nlp_cons, create_nlp)."""
+    try:
+        pb = problem_for("paper-lo-terminal", terminal="lqr")
+    except TypeError:
+        pytest.skip("no LQR terminal set in this tree")
+    ocp = pb.ocp
+    z0, P, cold = pb.start()
+    scal = Scalarization((1.0, 0.0))
+    r = make_solver("do-mpc", TIGHT).solve(ocp, z0, P, scal, cold)
+    assert r.success, r.status
+    assert float(np.max(ocp.terminal_inequality(r.Z[-1], P[-1]))) <= 1e-8
+    assert kkt_report(ocp, z0, P, scal, r.U).worst <= 1e-6

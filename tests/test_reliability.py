@@ -88,3 +88,18 @@ def test_a_reused_run_directory_holds_only_the_new_run(tmp_path):
     assert manifest["complete"] and set(manifest["files"]) == {"trajectory.csv", "summary.json", "path.csv", "run.json"}
     assert not list(tmp_path.glob(".*.tmp"))  # no temporary file left behind
     assert np.isfinite(json.loads((tmp_path / "summary.json").read_text())["final_path_error"])
+
+
+@pytest.mark.parametrize("name", ["sqp-piqp", "pmp-newton"])
+def test_a_solve_past_its_time_limit_is_a_timeout(name):
+    """The common option time_limit: the solve stops with status timeout, the closed loop goes on."""
+    pb = build_problem(load_builtin("paper-ws").with_(horizon=5))
+    make_solver(name).solve(pb.ocp, *pb.start()[:2], *_ws(pb))  # built once: the limit is the solve's
+    log = run_closed_loop(pb, make_solver(name, {"time_limit": 1e-9}), steps=3)
+    assert [r["status"] for r in log.rows[:-1]] == ["timeout"] * 3 and log.status == "completed"
+
+
+def _ws(pb):
+    from problems.ocp import Scalarization
+
+    return Scalarization((0.5, 0.5)), pb.start()[2]

@@ -79,6 +79,11 @@ def _die_with_parent() -> None:
 def _worker_main(conn) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it ends the workers
     _die_with_parent()
+    import warnings
+
+    # numpy's overflow warnings inside a diverging backend would interleave with the progress bar; the
+    # run's statuses record what went wrong.
+    warnings.filterwarnings("ignore", category=RuntimeWarning)
     pin_threads()
     while True:
         try:

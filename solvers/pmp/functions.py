@@ -39,6 +39,7 @@ class Theta:
         self.x0, self.P, self.c, self.delta = x0, P, c, delta
         self.nu = np.zeros(len(delta))
         self.rho = 1.0
+        self.deadline = np.inf  # perf_counter time past which Newton stops with "timeout" (option time_limit)
 
     def vector(self) -> np.ndarray:
         """(x̂, vec P, c): the model function's data."""

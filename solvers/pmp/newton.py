@@ -11,6 +11,8 @@ predicted decrease of Φ below 1e3·eps·|Φ|.
 
 from __future__ import annotations
 
+import time
+
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -54,6 +56,8 @@ def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: 
             return U, "converged", it, True
         if it == o.max_iter:
             break
+        if time.perf_counter() > theta.deadline:
+            return U, "timeout", it, False
         d = descent_direction(Jac, F.ravel(order="F")).reshape(U.shape, order="F")
         slope = float(F.ravel(order="F") @ d.ravel(order="F"))
         # Near an active bound H_ω cannot be computed better than ~λ²·eps·|u|/γ (the gap

@@ -85,6 +85,8 @@ class PMPSolver:
             return SolveResult.failure(self.name, ocp, guess, "invalid input: non-finite data")
         fun = self._functions(ocp, bounded)
         theta = Theta(data[0], data[1].T, data[2], data[3])
+        if self.options.time_limit > 0:
+            theta.deadline = start + self.options.time_limit
         U = fun.push_inside(data[4].T)
         continuation = self.method == "cgmres" and not bounded
         memory = self._memory(ocp) if continuation else {}

@@ -48,6 +48,7 @@ class Iteration:
         self.filter = Filter()
         self.use_cone = bool(cones)
         self.t_eval = self.t_qp = self.t_conv = 0.0
+        self.deadline = time.perf_counter() + options.time_limit if options.time_limit > 0 else np.inf
         self._start(guess)
 
     def _start(self, guess: Guess) -> None:
@@ -117,6 +118,9 @@ class Iteration:
         self.n_acceptable = self.n_acceptable + 1 if self.kkt <= o.acceptable_tol else 0
         if o.acceptable_iter and self.n_acceptable >= o.acceptable_iter and not self.rti:
             self.status, self.success = "acceptable", True
+            return True
+        if not self.rti and time.perf_counter() > self.deadline:
+            self.status = "timeout"
             return True
         return self.it >= (1 if self.rti else o.max_iter)
 
