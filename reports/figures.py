@@ -6,7 +6,8 @@ or several (overlaid, one colour per run):
 
 * :func:`plot_paths`           -- Fig. 1 / Fig. 4: reference path and the vehicle's (x, y) trajectories.
 * :func:`plot_surge`           -- Fig. 2 / Fig. 5: surge velocity u(t) against the desired u_ref.
-* :func:`plot_inputs`          -- Fig. 3 / Fig. 6: thrust inputs Fu, Fv, Fr and the path input vs, with bounds.
+* :func:`plot_inputs`          -- Fig. 3 / Fig. 6: thrust inputs Fu, Fv, Fr and the path input vs (s̈ under
+  the path dynamics (39)), with bounds.
 * :func:`plot_value_functions` -- Fig. 7: J1 (J1* under LO) and J2 of the applied plans over time (log scale).
 * :func:`plot_solve_times`     -- (not in the paper) per-step solve-time distribution of each run.
 * :func:`plot_scaling`         -- (not in the paper) solve time over the horizon N, log-log, fitted slopes.
@@ -195,6 +196,15 @@ def plot_surge(runs: Run | Sequence[Run], out_png: str | Path, title: str) -> No
 _INPUT_PANELS = (("Fu", "$F_u$ [N]"), ("Fv", "$F_v$ [N]"), ("Fr", r"$F_r$ [N$\cdot$m]"), ("vs", "$v_s$ [m/s]"))
 
 
+_SDDOT_LABEL = r"$\ddot s$ [m/s$^2$]"
+
+
+def _second_order(run: Run) -> bool:
+    """Whether the run's fourth input is s̈ (the path dynamics (39), implied by error coordinates)."""
+    switches = run.meta.get("switches") or {}
+    return run.meta.get("coordinates") == "error" or switches.get("path_dynamics") == "second-order"
+
+
 def _bounds(run: Run, col: str) -> tuple[Any, Any]:
     if col == "vs":
         return run.meta.get("vs_min"), run.meta.get("vs_max")
@@ -220,6 +230,7 @@ def plot_inputs(runs: Run | Sequence[Run], out_png: str | Path, title: str) -> N
     """
     runs = _as_runs(runs)
     single = len(runs) == 1
+    second = [_second_order(r) for r in runs]
     fig, axes = plt.subplots(4, 1, sharex=True, figsize=(9.5, 8.5))
     for ax, (col, ylabel) in zip(axes, _INPUT_PANELS):
         marked = False
@@ -228,7 +239,14 @@ def plot_inputs(runs: Run | Sequence[Run], out_png: str | Path, title: str) -> N
             ax.plot(t, v, drawstyle="steps-post", color=_color(i), lw=1.3 if single else 1.1,
                     alpha=1.0 if single else 0.85, label="input (held on $[t_k, t_{k+1})$)" if single else run.label)
             marked |= _mark_failures(ax, t, v, run.failed, label=not marked)
-        _draw_bounds(ax, col, runs)
+        if col == "vs" and any(second):
+            # Under (39) the column holds s̈; its bound (sddot_max) is not in run.json, vs_min/vs_max bound ṡ.
+            ylabel = _SDDOT_LABEL if all(second) else f"{ylabel} / {_SDDOT_LABEL}"
+            first = [r for r, so in zip(runs, second) if not so]
+            if first:
+                _draw_bounds(ax, col, first)
+        else:
+            _draw_bounds(ax, col, runs)
         ax.set_ylabel(ylabel)
         ax.grid(True, alpha=0.3)
     _union_legend(axes)

@@ -168,14 +168,15 @@ PARETO = TableSchema(
 )
 CLAIMS = TableSchema(
     "claims.csv",
-    {"solver": "str", "claim": "str", "conventions": "str", "measured": "str", "criterion": "str", "holds": "bool"},
+    {"solver": "str", "claim": "str", "conventions": "str", "variant": "str", "measured": "str", "criterion": "str",
+     "holds": "bool"},
     required=("claim", "conventions", "measured", "criterion", "holds"),
 )
 EXPERIMENTS = TableSchema(
     "experiments.csv",
-    {"run": "str", "purpose": "str", "formulation": "str", "conventions": "str", "input_reference": "str",
-     "epsilon": "str", "convergence_time_s": "float", "mean_surge_last_5s": "float", "J1_star_increases": "int",
-     "failed_steps": "int"},
+    {"run": "str", "purpose": "str", "formulation": "str", "conventions": "str", "variant": "str",
+     "input_reference": "str", "feedforward": "str", "coordinates": "str", "epsilon": "str",
+     "convergence_time_s": "float", "mean_surge_last_5s": "float", "J1_star_increases": "int", "failed_steps": "int"},
     required=("run", "purpose", "epsilon", "mean_surge_last_5s", "J1_star_increases"),
 )
 

@@ -20,8 +20,18 @@ additions: they change no trajectory and no cost.
   which nothing depends on), every derivative by scipy's finite differences (python-control
   passes none): this is what makes it slow.
 * **Warm start**: the guess's inputs (``initial_guess``); python-control has no multipliers to
-  start from. **Multipliers**: none of the dynamics or bounds (single shooting through scipy);
-  ν from SLSQP's ``multipliers`` of the J_j ≤ δ_j rows (the QP multipliers of its last iterate).
+  start from. **Multipliers**: none (single shooting through scipy gives no dynamics or bound
+  multipliers). SLSQP's QP multiplier of J_1 ≤ δ at its last iterate is in the stats
+  (``slsqp_nu``), not in ``nu``: it is within about 1e-3 of the exact ν (finite-difference
+  gradients), so Theorem 1 takes the ν estimated from the problem (bench/kkt.py) instead.
+* **Accuracy** (``agreement_tol = 1e-4``): SLSQP's ftol is absolute and its gradients finite
+  differences, so it stops where the objective no longer changes by ftol (default 1e-4 against
+  objectives of 1e2 to 1e5). Against IPOPT at tol 1e-10 on the built-in scenarios (N = 4 and 10,
+  cold and warm, WS and both LO stages, and every 20th state of the paper-ws closed loop) the
+  relative objective gaps were 1e-9 to 6e-5; the KKT residual from the problem 1e-6 to 7e-2
+  (the objective is flat along some inputs, which finite differences do not resolve). About one
+  solve in ten ends in SLSQP's "Positive directional derivative for linesearch" (success False),
+  usually next to the optimum; a smaller ftol makes that more frequent, not the answer better.
 * **time_limit**: checked in scipy's per-iteration ``callback``, which stops the solve
   (status ``timeout``); one iteration can run past it.
 
@@ -51,10 +61,9 @@ from solvers.result import SolveResult
 class ControlOptimalOptions(Options):
     method: str = option("SLSQP", lambda k, v: choice(k, v, ("SLSQP", "trust-constr")),
                          "scipy.optimize.minimize method (trust-constr does not converge here within max_iter)")
-    ftol: float = option(1e-4, tolerance,
-                         "SLSQP's ftol: absolute, on the objective's change and its KKT measures "
-                         "(trust-constr: gtol and xtol); below ~1e-6 SLSQP ends in 'Positive directional "
-                         "derivative for linesearch' at the same point (finite-difference gradients)")
+    ftol: float = option(2e-9, tolerance,
+                         "relative: SLSQP's ftol (absolute, on the objective's change and its optimality measures; "
+                         "trust-constr: gtol and xtol) is ftol·max(1, |f|), f the objective where a pass starts")
     max_iter: int = option(500, lambda k, v: integer(k, v, 1, 100_000), "scipy's maxiter")
 
 
@@ -96,6 +105,9 @@ def _io(fun: ca.Function) -> tuple[list, list]:
     """Symbolic inputs and outputs of a CasADi function, for Compiled."""
     args = [ca.SX.sym(f"a{i}", fun.size1_in(i), fun.size2_in(i)) for i in range(fun.n_in())]
     return args, fun.call(args)
+
+
+MAX_PASSES = 3  # SLSQP runs per solve at most (ftol rescaled to the objective reached)
 
 
 class ControlOptimalSolver:
@@ -183,11 +195,6 @@ class ControlOptimalSolver:
 
             terminal_constraints.append(NonlinearConstraint(objective_bounds, -np.inf, np.array([d for _, d in scal.bounds])))
 
-        options = {"maxiter": o["max_iter"]}
-        if o["method"] == "SLSQP":
-            options["ftol"] = o["ftol"]
-        else:
-            options.update(gtol=o["ftol"], xtol=o["ftol"])
         started = time.perf_counter()
         timed_out = [False]
         if o["time_limit"] > 0:
@@ -198,21 +205,42 @@ class ControlOptimalSolver:
 
             minimize_kwargs["callback"] = callback
 
-        U0 = np.asarray(guess.U, dtype=float)
-        u_guess = np.vstack([U0, U0[-1:]]).T  # (nu, N+1): the input at t_N is free and unused
+        def objective(U: np.ndarray) -> float:
+            value = float(np.dot(c, ocp.evaluate(ocp.rollout(x0, U), U, P)))
+            return value if np.isfinite(value) else 1.0
+
         X0 = np.concatenate([np.asarray(x0, dtype=float), [0.0], np.zeros(nq)])
-        try:
-            with _quiet():
-                res = opt.solve_ocp(
-                    sys_, timepts, X0, integral_cost, trajectory_constraints=trajectory,
-                    terminal_cost=terminal_cost, terminal_constraints=terminal_constraints,
-                    initial_guess=u_guess, print_summary=False, minimize_method=o["method"],
-                    minimize_options=options, minimize_kwargs=minimize_kwargs)
-        except (ValueError, RuntimeError, np.linalg.LinAlgError) as exc:
-            return SolveResult.failure(self.name, ocp, guess, f"error: {exc}".splitlines()[0],
-                                       time.perf_counter() - started)
+        U = np.asarray(guess.U, dtype=float)
+        # SLSQP's ftol is absolute: it is ftol·max(1, |f|) at the start of a pass, and a pass that ends at an
+        # objective far below its start is run again from there (objectives range from 1e-3 near the path to 1e5).
+        scale = max(1.0, abs(objective(U)))
+        counts = np.zeros(3)
+        iterations, passes = 0, 0
+        while True:
+            ftol = o["ftol"] * scale
+            options = {"maxiter": o["max_iter"]}
+            options.update({"ftol": ftol} if o["method"] == "SLSQP" else {"gtol": ftol, "xtol": ftol})
+            try:
+                with _quiet():
+                    res = opt.solve_ocp(
+                        sys_, timepts, X0, integral_cost, trajectory_constraints=trajectory,
+                        terminal_cost=terminal_cost, terminal_constraints=terminal_constraints,
+                        initial_guess=np.vstack([U, U[-1:]]).T,  # (nu, N+1): the input at t_N is free and unused
+                        print_summary=False, minimize_method=o["method"],
+                        minimize_options=options, minimize_kwargs=minimize_kwargs)
+            except (ValueError, RuntimeError, np.linalg.LinAlgError) as exc:
+                return SolveResult.failure(self.name, ocp, guess, f"error: {exc}".splitlines()[0],
+                                           time.perf_counter() - started)
+            passes += 1
+            iterations += int(getattr(res, "nit", 0) or 0)
+            pr = res.problem
+            counts += (pr.cost_evaluations, pr.constraint_evaluations + pr.eqconst_evaluations, pr.system_simulations)
+            U = np.asarray(res.inputs, dtype=float).reshape(nu, N + 1)[:, :N].T.copy()
+            reached = max(1.0, abs(objective(np.clip(U, f.lbu, f.ubu))))
+            if not res.success or timed_out[0] or passes >= MAX_PASSES or reached > 0.1 * scale:
+                break
+            scale = reached
         elapsed = time.perf_counter() - started
-        U = np.asarray(res.inputs, dtype=float).reshape(nu, N + 1)[:, :N].T.copy()
         # SLSQP holds the input constraints to its tolerance (a violation of ~1e-8 relative): the plan is clipped
         # to the box, and Z rolled out from it.
         bound_violation = float(np.max(np.maximum(U - f.ubu, f.lbu - U), initial=0.0))
@@ -220,24 +248,19 @@ class ControlOptimalSolver:
         Z = ocp.rollout(x0, U)
         J = ocp.evaluate(Z, U, P)
         finite_ok = bool(np.all(np.isfinite(U)) and np.all(np.isfinite(J)))
-        if timed_out[0]:
-            status = "timeout"
-        else:
-            status = str(res.message)
-        nu_ = np.array([])
+        status = "timeout" if timed_out[0] else str(res.message)
+        stats = {}
         if nq and o["method"] == "SLSQP" and getattr(res, "multipliers", None) is not None:
-            nu_ = np.asarray(res.multipliers, dtype=float)[-nq:].copy()
-        stats = {
-            "cost_evaluations": float(res.problem.cost_evaluations),
-            "constraint_evaluations": float(res.problem.constraint_evaluations + res.problem.eqconst_evaluations),
-            "simulations": float(res.problem.system_simulations),
-            "bound_violation": bound_violation,
-        }
+            stats["slsqp_nu"] = float(np.asarray(res.multipliers, dtype=float)[-nq])  # the first bound's
+        stats.update({
+            "cost_evaluations": float(counts[0]), "constraint_evaluations": float(counts[1]),
+            "simulations": float(counts[2]), "bound_violation": bound_violation, "passes": float(passes),
+        })
         return SolveResult(
             solver=self.name, status=status, success=bool(res.success) and finite_ok and not timed_out[0],
             Z=Z, U=U, J=J, objective=float(np.dot(scal.weights, J)),
-            iterations=int(getattr(res, "nit", 0) or 0), solve_time_s=elapsed,
-            lam_dyn=np.zeros((N + 1, nx)), lam_u=np.zeros((N, nu)), lam_z=np.zeros((N + 1, nx)), nu=nu_,
+            iterations=iterations, solve_time_s=elapsed,
+            lam_dyn=np.zeros((N + 1, nx)), lam_u=np.zeros((N, nu)), lam_z=np.zeros((N + 1, nx)), nu=np.array([]),
             stats=stats,
         )
 
@@ -246,7 +269,11 @@ STATS = {
     "cost_evaluations": Stat("–", "python-control's cost function calls (finite differences included)"),
     "constraint_evaluations": Stat("–", "python-control's constraint function calls (inequality and equality)"),
     "simulations": Stat("–", "rollouts of the system (python-control's input_output_response)"),
+    "passes": Stat("–", "SLSQP runs: one more from where a run ended when its objective fell below a tenth of the "
+                        "start's (ftol rescaled)"),
     "bound_violation": Stat("–", "largest violation of the input box by SLSQP's answer, clipped before it is returned"),
+    "slsqp_nu": Stat("–", "LO stage 2: SLSQP's QP multiplier of J_j ≤ δ_j at its last iterate (not reported as ν: "
+                          "about 1e-3 relative of the exact one)"),
 }
 
 CAPABILITIES = {"objective_bounds": True, "state_bounds": True, "multipliers": False, "rti": False}
@@ -262,5 +289,8 @@ register(Backend(
     agreement_tol=1e-4,
     requires=("control",),
     stats=STATS,
-    compare_steps=10,
+    default=False,
+    not_default="seconds per solve (every derivative a finite difference through python-control's rollouts): "
+                "a 30-step closed loop takes minutes; name it (--solvers control-optimal)",
+    compare_steps=5,  # named in a comparison: 5 closed-loop steps (10 solves on LO) per run
 ))

@@ -106,7 +106,7 @@ def test_reproduce_writes_claims_figures_and_report(tmp_path):
     assert len(claims) == 1 + 40  # the claims under paper, authors, authors with the full feed-forward, Section V
     assert claims[0] == "solver,claim,conventions,variant,measured,criterion,holds"
     report = (out / "REPRODUCTION.md").read_text()
-    assert report.count("![") == 16
+    assert report.count("![") == 20  # Figs. 1-7 under each preset, Figs. 4-7 of the Section V LO, solve times, Pareto
     for line in report.splitlines():
         if line.startswith("!["):
             assert (out / line.split("](")[1].rstrip(")")).stat().st_size > 5000

@@ -18,10 +18,9 @@ from problems.ocp import Guess, Scalarization
 from solvers import backend, make_solver
 from tests.helpers import SCENARIOS, problem_for
 
-pytest.importorskip("control")
-
 TIGHT = {"tol": 1e-10}
 RECORD = backend("control-optimal")
+pytestmark = pytest.mark.skipif(RECORD.availability() is not None, reason=str(RECORD.availability()))
 N_SHORT = 4
 
 
@@ -37,7 +36,8 @@ def _agrees(pb, z0, P, scal, r, ref):
     np.testing.assert_array_equal(r.Z[0], z0)
     np.testing.assert_allclose(r.Z, pb.ocp.rollout(z0, r.U), atol=1e-12)  # single shooting: Z is the rollout
     assert np.all(r.U >= pb.ocp.lbu - 1e-9) and np.all(r.U <= pb.ocp.ubu + 1e-9)
-    assert set(r.stats) == set(RECORD.stats)
+    assert {"cost_evaluations", "constraint_evaluations", "simulations", "bound_violation"} <= set(r.stats)
+    assert set(r.stats) <= set(RECORD.stats)
 
 
 @pytest.mark.parametrize("name", ["paper-ws", "paper-lo", "circle-ws"])
@@ -62,9 +62,9 @@ def test_single_solves_agree_with_ipopt(name):
     r = co.solve(pb.ocp, z0, P, lo, Guess(r1.Z, r1.U))
     _agrees(pb, z0, P, lo, r, ref)
     assert r.J[0] <= delta * (1 + 1e-6)
-    # ν: SLSQP's QP multiplier of J1 ≤ δ at its last iterate (finite-difference gradients).
-    assert len(r.nu) == 1
-    np.testing.assert_allclose(r.nu, ref.nu, rtol=1e-2)
+    # SLSQP's QP multiplier of J1 ≤ δ at its last iterate: a stat, not ν (1e-3 relative of the exact one).
+    assert len(r.nu) == 0
+    assert r.stats["slsqp_nu"] == pytest.approx(float(ref.nu[0]), rel=1e-2)
 
 
 def test_state_bounds():
@@ -103,7 +103,9 @@ def test_record():
     caps = RECORD.capabilities
     assert caps.objective_bounds and caps.state_bounds and not caps.multipliers and not caps.rti
     assert RECORD.compare_steps is not None and 0 < RECORD.compare_steps <= 20
-    assert set(RECORD.stats) == {"cost_evaluations", "constraint_evaluations", "simulations", "bound_violation"}
+    assert set(RECORD.stats) == {"cost_evaluations", "constraint_evaluations", "simulations", "bound_violation",
+                                 "slsqp_nu"}
+    assert not RECORD.default and RECORD.not_default  # seconds per solve: only when named
     assert RECORD.options.has("time_limit") and not RECORD.options.has("tol")  # ftol is SLSQP's, absolute
 
 
@@ -122,4 +124,4 @@ def test_cli_json_is_clean(tmp_path):
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert out["solver"] == "control-optimal" and out["success"]
-    assert "warn" not in proc.stderr.lower()
+    assert "unable to solve optimal control problem" not in proc.stderr

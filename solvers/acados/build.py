@@ -68,7 +68,8 @@ def input_scale(ocp: OCP, compiled: dict) -> np.ndarray:
     """
     if not compiled.get("scale_inputs", True):
         return np.ones(ocp.nu)
-    m = np.fmax(np.where(np.isfinite(ocp.lbu), np.abs(ocp.lbu), 0.0), np.where(np.isfinite(ocp.ubu), np.abs(ocp.ubu), 0.0))
+    lo = np.where(np.isfinite(ocp.lbu), np.abs(ocp.lbu), 0.0)
+    m = np.fmax(lo, np.where(np.isfinite(ocp.ubu), np.abs(ocp.ubu), 0.0))
     return np.where(m > 0, m, 1.0)
 
 

@@ -1,11 +1,12 @@
 """Code generation and build of one acados solver, run in a subprocess of its own.
 
-``python -m solvers.acados.generate SPEC.json OUTDIR`` reads the problem's structure (the
+``python solvers/acados/generate.py SPEC.json OUTDIR`` (a script: it imports nothing of the
+project) reads the problem's structure (the
 OCP's CasADi functions serialised, dimensions, bounds, the bounded objectives and the
 solver options; written by :func:`solvers.acados.build.solver_library`), builds the
 ``AcadosOcp``, lets acados render its C templates, compiles the solver with ``make``
-and links the project's C shim (solvers/acados/shim.py) into one shared library,
-``OUTDIR/libmompc_acados.so``.
+and links the project's C shim (``OUTDIR/mompc_shim.c``, from solvers/acados/shim.py) with
+it into one shared library, ``OUTDIR/libmompc_acados.so``.
 
 It runs apart from the benchmark's process because acados' Python package prints to
 stdout and calls ``os.chdir`` and ``os.system`` while it generates, and because it
@@ -27,7 +28,8 @@ stage-wise form), as this module writes it:
   CONVEXIFY's dual correction handles; a nonlinear terminal constraint it does not), whose
   multiplier gives ν_j of L = f + ν (J_j − δ_j);
 * z_0 = x̂ as the stage-0 bounds on every component; input bounds on every stage; the
-  finite state bounds on stages 1 … N−1, the finite terminal bounds on stage N.
+  finite state bounds on stages 1 … N−1, the finite terminal bounds on stage N, those with
+  lb = ub declared equalities (:func:`_terminal_equalities`).
 """
 
 from __future__ import annotations
@@ -150,9 +152,7 @@ def build_ocp(spec: dict):
     so.qp_solver_ric_alg = opts["qp_ric_alg"]
     so.qp_solver_iter_max = opts["qp_max_iter"]
     so.qp_solver_warm_start = opts["qp_warm_start"]
-    so.nlp_solver_max_iter = opts["max_iter"]
-    so.tol = opts["tol"]
-    if opts["qp_tol"] > 0:
+    if opts["qp_tol"] > 0:  # max_iter and tol are set per solve (solvers/acados/shim.py)
         so.qp_tol = opts["qp_tol"]
     so.levenberg_marquardt = opts["levenberg_marquardt"]
     so.nlp_solver_step_length = opts["step_length"]
@@ -181,7 +181,7 @@ def _terminal_equalities(source: Path, ocp) -> None:
     dims_at = text.find("    nbxe[0] = ")
     model_at = text.find('    free(idxbxe_0);\n')
     if dims_at < 0 or model_at < 0:
-        raise SystemExit("cannot declare the terminal equalities: the generated solver's layout is not the expected one")
+        raise SystemExit("cannot declare the terminal equalities: the generated solver is not laid out as expected")
     dims_line = f"    nbxe[N] = {len(equal)};\n"
     values = ", ".join(str(j) for j in equal)
     model_lines = (f"    int idxbxe_e[{len(equal)}] = {{{values}}};\n"

@@ -4,7 +4,8 @@ The Python side passes flat numpy buffers (x̂, the stage parameters, the starti
 δ) and gets the solution, the multipliers and the statistics back in the same call, so
 the harness costs one ctypes call and a few numpy copies per solve (acados' own Python
 wrapper makes one ctypes call per stage and field). ``MODEL`` is replaced by the
-generated model's name, ``MACRO`` by its upper-case form (the header's macros). Layout of the statistics vector: see :data:`STAT_FIELDS`.
+generated model's name, ``MACRO`` by its upper-case form (the header's macros). Layout of the
+statistics vector: see :data:`STAT_FIELDS`.
 """
 
 STAT_FIELDS = ("status", "sqp_iter", "time_tot", "time_lin", "time_qp", "time_qp_solver_call", "time_reg",
@@ -34,6 +35,7 @@ typedef struct {
     ocp_nlp_solver *solver;
     void *opts;
     int N, nx, nu, np, max_iter, rti, verbose;
+    double tol;
     int *nlam;
 } mompc_handle;
 
@@ -83,7 +85,8 @@ void *mompc_create(int *dims) {
     h->nx = MACRO_NX;
     h->nu = MACRO_NU;
     h->np = MACRO_NP;
-    h->max_iter = dims[4];
+    h->max_iter = -1;  /* set by the first run */
+    h->tol = -1.0;
     h->rti = dims[5];
     h->verbose = dims[6 + MACRO_N + 1];
     h->nlam = calloc(h->N + 1, sizeof(int));
@@ -110,12 +113,19 @@ typedef struct {
     const double *x0, *par, *lbx_e, *ubx_e;
     double *x, *u, *pi, *lam, *stats;
     int nbx_e;
+    /* The slacks t of the start, entry j = sign[j] * v + off[j], v = x[src] (src >= 0) or u[-1 - src]:
+       acados measures its inequality residual and merit on t, so t must match the start. */
+    const int *t_src;
+    const double *t_sign, *t_off;
+    double *t;
 } mompc_buffers;
 
 void *mompc_bind(void *handle, const double *x0, const double *par, double *x, double *u, double *pi, double *lam,
-                 const double *lbx_e, const double *ubx_e, int nbx_e, double *stats) {
+                 const double *lbx_e, const double *ubx_e, int nbx_e, double *stats,
+                 const int *t_src, const double *t_sign, const double *t_off, double *t) {
     mompc_buffers *b = calloc(1, sizeof(mompc_buffers));
     (void) handle;
+    b->t_src = t_src; b->t_sign = t_sign; b->t_off = t_off; b->t = t;
     b->x0 = x0; b->par = par; b->x = x; b->u = u; b->pi = pi; b->lam = lam;
     b->lbx_e = lbx_e; b->ubx_e = ubx_e; b->nbx_e = nbx_e; b->stats = stats;
     return b;
@@ -123,10 +133,22 @@ void *mompc_bind(void *handle, const double *x0, const double *par, double *x, d
 
 void mompc_unbind(void *buffers) { free(buffers); }
 
-/* One solve from the bound buffers. time_limit > 0: one SQP iteration per acados call, stopping
+/* One solve from the bound buffers, with acados' max_iter and its four tolerances set to tol.
+   time_limit > 0: one SQP iteration per acados call, stopping
    once past the limit (status 100: timeout). Returns acados' status. */
-int mompc_run(void *handle, void *buffers, double time_limit) {
+int mompc_run(void *handle, void *buffers, double time_limit, int max_iter, double tol) {
     mompc_handle *h = handle;
+    if (!h->rti && max_iter != h->max_iter) {
+        h->max_iter = max_iter;
+        ocp_nlp_solver_opts_set(h->config, h->opts, "max_iter", &max_iter);
+    }
+    if (!h->rti && tol != h->tol) {
+        h->tol = tol;
+        ocp_nlp_solver_opts_set(h->config, h->opts, "tol_stat", &tol);
+        ocp_nlp_solver_opts_set(h->config, h->opts, "tol_eq", &tol);
+        ocp_nlp_solver_opts_set(h->config, h->opts, "tol_ineq", &tol);
+        ocp_nlp_solver_opts_set(h->config, h->opts, "tol_comp", &tol);
+    }
     mompc_buffers *b = buffers;
     double t0 = mompc_now();
     int N = h->N, nx = h->nx, nu = h->nu, np = h->np;
@@ -142,11 +164,19 @@ int mompc_run(void *handle, void *buffers, double time_limit) {
         ocp_nlp_out_set(h->config, h->dims, h->out, k, "x", x + k * nx);
         if (k < N) ocp_nlp_out_set(h->config, h->dims, h->out, k, "u", u + k * nu);
     }
-    double *l = lam;
+    double *l = lam, *t = b->t;
+    for (int j = 0, n = 0; n <= N; n++) {
+        for (int e = 0; e < h->nlam[n]; e++, j++) {
+            int src = b->t_src[j];
+            t[j] = b->t_sign[j] * (src >= 0 ? x[src] : u[-1 - src]) + b->t_off[j];
+        }
+    }
     for (int k = 0; k <= N; k++) {
         if (k < N) ocp_nlp_out_set(h->config, h->dims, h->out, k, "pi", pi + k * nx);
         ocp_nlp_out_set(h->config, h->dims, h->out, k, "lam", l);
+        ocp_nlp_out_set(h->config, h->dims, h->out, k, "t", t);
         l += h->nlam[k];
+        t += h->nlam[k];
     }
     int status, iters = 0, calls = 0, it;
     double tot = 0, lin = 0, qp = 0, qpc = 0, reg = 0, v;

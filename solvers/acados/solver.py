@@ -41,11 +41,12 @@ from solvers.result import SolveResult
 
 STATUS = {-1: "acceptable", 0: "success", 1: "nan_detected", 2: "max_iter", 3: "min_step", 4: "qp_failure", 5: "ready",
           100: "timeout"}
-AUTO_SCALE = 100.0  # objective_scale = 0: σ = AUTO_SCALE / the largest weight (10 … 1000 all converge here)
+AUTO_SCALE = 10.0  # objective_scale = 0: σ = AUTO_SCALE / the largest weight (cold starts of the built-in
+# scenarios: 10 converges on all, 100 fails LO stage 1 of paper-lo, 3 fails LO stage 2 of paper-lo)
 _S = {name: i for i, name in enumerate(STAT_FIELDS)}
 # Options compiled into the generated solver (a change means another build); the rest are read per solve.
 COMPILED = ("hessian", "regularize", "globalization", "qp_solver", "cond_N", "hpipm_mode", "qp_ric_alg",
-            "qp_max_iter", "qp_warm_start", "max_iter", "tol", "qp_tol", "levenberg_marquardt", "step_length",
+            "qp_max_iter", "qp_warm_start", "qp_tol", "levenberg_marquardt", "step_length",
             "alpha_min", "alpha_reduction", "cost", "scale_inputs")
 INF = 1e10
 
@@ -100,7 +101,6 @@ class _Native:
         nb = len(self.bounded)
         self.N, self.nx, self.nu, self.nxa, self.nb = N, nx, nu, nx + nb, nb
         dims = np.zeros(6 + N + 2, dtype=np.int32)
-        dims[4] = spec["options"]["max_iter"]
         dims[5] = mode == "rti"
         dims[-1] = verbose
         lib = self.library
@@ -108,10 +108,10 @@ class _Native:
         lib.mompc_create.argtypes = [ctypes.c_void_p]
         lib.mompc_free.argtypes = [ctypes.c_void_p]
         lib.mompc_bind.restype = ctypes.c_void_p
-        lib.mompc_bind.argtypes = [ctypes.c_void_p] * 9 + [ctypes.c_int, ctypes.c_void_p]
+        lib.mompc_bind.argtypes = [ctypes.c_void_p] * 9 + [ctypes.c_int] + [ctypes.c_void_p] * 5
         lib.mompc_unbind.argtypes = [ctypes.c_void_p]
         lib.mompc_run.restype = ctypes.c_int
-        lib.mompc_run.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double]
+        lib.mompc_run.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double, ctypes.c_int, ctypes.c_double]
         self._free, self._unbind = lib.mompc_free, lib.mompc_unbind
         self.handle = lib.mompc_create(dims.ctypes.data)
         self.buffers = None
@@ -187,11 +187,40 @@ class _Native:
         self.up, self.lo = np.array(up, dtype=np.intp), np.array(lo, dtype=np.intp)
         self.z_rows, self.z_cols = np.array(self.z_rows, dtype=np.intp), np.array(self.z_cols, dtype=np.intp)
         self.nz = len(self.z_rows)
+        # The slacks t of a start (same layout as lam), t = sign·v + off, v = x[src] or u[−1−src]: consistent
+        # with the start, as acados' residuals and merit function expect (with t = 0 a warm start crawls).
+        src, sign, off = [], [], []
+        lbu, ubu = ocp.lbu / self.D, ocp.ubu / self.D
+        lbx = np.where(np.isfinite(ocp.lbx), ocp.lbx, -INF)
+        ubx = np.where(np.isfinite(ocp.ubx), ocp.ubx, INF)
+        for k in range(N):
+            u_src = [-1 - (k * nu + i) for i in range(nu)]
+            x_idx = np.arange(self.nxa) if k == 0 else idx_x
+            x_src = [k * self.nxa + int(i) for i in x_idx]
+            x_sign = [0.0] * len(x_idx) if k == 0 else [1.0] * len(x_idx)  # stage 0: x = x̂, t = 0
+            x_lo = [0.0] * len(x_idx) if k == 0 else list(-lbx[idx_x])
+            x_up = [0.0] * len(x_idx) if k == 0 else list(ubx[idx_x])
+            src += u_src + x_src + u_src + x_src
+            sign += [1.0] * nu + x_sign + [-1.0] * nu + [-s for s in x_sign]
+            off += list(-lbu) + x_lo + list(ubu) + x_up
+        x_src = [N * self.nxa + int(i) for i in idx_N] + [N * self.nxa + nx + j for j in range(nb)]
+        src += x_src + x_src
+        sign += [1.0] * len(x_src) + [-1.0] * len(x_src)
+        off += list(-self.lbN) + list(self.ubN)
+        self.t_src = np.array(src, dtype=np.int32)
+        self.t_sign, self.t_off = np.array(sign), np.array(off)
+        self.t = np.zeros(len(src))
+        if len(src) != len(self.lam):
+            raise RuntimeError("unexpected slack layout")
+        n_lo = offsets[N] + len(idx_N)  # the accumulators' entries of t: lower, then upper bounds
+        self.t_acc_lo = n_lo + np.arange(nb)
+        self.t_acc_up = offsets[N] + half + len(idx_N) + np.arange(nb)
         self.m_scale = np.concatenate([np.tile(self.D, N), np.ones(nx + self.nz + nb)])  # acados' m / σ: ours × this
         self.buffers = lib.mompc_bind(self.handle, self.x0.ctypes.data, self.par.ctypes.data, self.x.ctypes.data,
                                       self.u.ctypes.data, self.pi.ctypes.data, self.lam.ctypes.data,
                                       self.lbN.ctypes.data, self.ubN.ctypes.data, len(self.ubN) if nb else 0,
-                                      self.stats.ctypes.data)
+                                      self.stats.ctypes.data, self.t_src.ctypes.data, self.t_sign.ctypes.data,
+                                      self.t_off.ctypes.data, self.t.ctypes.data)
         self.run = lib.mompc_run
 
     def __del__(self) -> None:
@@ -222,6 +251,8 @@ class AcadosSolver:
         self.time_limit = float(self.options.get("time_limit", 0.0))
         self.objective_scale = float(self.options["objective_scale"])
         self.acceptable_tol = float(self.options["acceptable_tol"])
+        self.max_iter = int(self.options["max_iter"]) if mode == "sqp" else 1
+        self.tol = float(self.options["tol"])
         self._compiled = {k: self.options[k] for k in COMPILED}
         self._compiled["mode"] = mode
         self._key = ("acados", mode, tuple(sorted(self._compiled.items())))
@@ -281,6 +312,8 @@ class AcadosSolver:
             deltas = [sigma * d for _, d in scal.bounds]
             n.ubN[-nb:] = deltas
             n.lbN[-nb:] = -np.abs(deltas)  # J_j ≥ −|δ_j|: never active (a far bound stalls HPIPM)
+            n.t_off[n.t_acc_lo] = -n.lbN[-nb:]
+            n.t_off[n.t_acc_up] = n.ubN[-nb:]
         s = n.stats
         warm = guess.lam_dyn is not None
         lam = n.lam
@@ -301,7 +334,7 @@ class AcadosSolver:
             lam[n.lo] = np.maximum(-m, 0.0)
         else:
             n.pi[:] = 0.0
-        code = n.run(n.handle, n.buffers, self.time_limit)
+        code = n.run(n.handle, n.buffers, self.time_limit, self.max_iter, self.tol)
         if code == 2 and self.mode == "sqp" and max(s[7], s[8], s[9], s[10]) <= self.acceptable_tol:
             code = -1  # the iteration limit, at residuals within acceptable_tol: a success
         # Read back.

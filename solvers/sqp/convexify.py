@@ -48,7 +48,7 @@ def riccati_convexify(H: np.ndarray, HN: np.ndarray, A: np.ndarray, B: np.ndarra
     Riccati cost-to-go, so the blocks are M_k − diag(P_k, 0) with M_k = H_k + C_kᵀ P_{k+1} C_k (Schur
     complement ``floor``·I), positive definite exactly when every M_uu,k is, i.e. when the
     condensed (reduced) Hessian is: the exact Hessian is kept wherever the QP is convex on its
-    feasible set. The equality multipliers of the modified QP differ by P_k d_z,k.
+    feasible set. The equality multipliers of the modified QP exceed the unmodified one's by P_k d_z,k.
     Returns (H̃, H̃_N, Δq, P (N+1, nx, nx)), or None where some M_uu,k is not positive definite.
     """
     N, nx = A.shape[0], A.shape[1]
@@ -74,15 +74,42 @@ def riccati_convexify(H: np.ndarray, HN: np.ndarray, A: np.ndarray, B: np.ndarra
     return Ht, eye.copy(), dq.ravel(), Ps
 
 
+ACTIVE_RHO = (1.0, 1e3, 1e6)  # curvature on the active bounds, relative to the Hessian's diagonal: tried in turn
+
+
+def active_curvature(H: np.ndarray, HN: np.ndarray, q: np.ndarray, active: np.ndarray, centre: np.ndarray,
+                     rho: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """H + ρ Σ_{j active} e_j e_jᵀ and q − ρ c_j e_j: the term ½ ρ (d_j − c_j)² on each active bound d_j = c_j.
+
+    Where the QP keeps those bounds active the term and its gradient vanish at its solution, so the
+    solution and every multiplier are the unmodified QP's; it only removes, from the Riccati
+    recursion, curvature along directions the active bounds exclude (bang-bang inputs, a terminal
+    set), where the full-space reduced Hessian may be indefinite while the problem's second-order
+    conditions (on the free directions) hold.
+    """
+    N, nv = H.shape[0], H.shape[1]
+    pen = np.where(active, rho, 0.0)
+    H, HN, q = H.copy(), HN.copy(), q - pen * centre
+    idx = np.arange(nv)
+    H[:, idx, idx] += pen[: N * nv].reshape(N, nv)
+    HN[np.diag_indices(HN.shape[0])] += pen[N * nv :]
+    return H, HN, q
+
+
 def exact_qp_hessian(ev: Evaluation, b: np.ndarray, q: np.ndarray, nu: np.ndarray, cones: tuple, how: str,
-                     floor: float, mirror: bool = False) -> tuple:
+                     floor: float, mirror: bool = False, active: np.ndarray | None = None,
+                     centre: np.ndarray | None = None) -> tuple:
     """Positive semidefinite blocks for the exact Hessian of the Lagrangian (see riccati_convexify).
 
     With a cone, the cone itself carries ν · 2 J_rᵀ W J_r of the bounded objective: the blocks
     should hold the rest. When that rest is not convex on the feasible set, the blocks keep the
     whole Lagrangian Hessian (the cone's curvature then counts twice: a safe, slower step), and
-    when even that is not, each block is mirrored (or clipped: ``how``). Returns (H, H_N, q, P or
-    None, modified).
+    when even that is not, each block is mirrored (or clipped: ``how``). ``active`` (a mask over d)
+    marks the bounds held active at w, d_j = ``centre``_j: they get the curvature of
+    active_curvature (ρ = ACTIVE_RHO × the Hessian's largest diagonal entry, the next where the
+    recursion still fails), which leaves the QP's solution unchanged while they stay active.
+    Returns (H, H_N, q, P or None, modified, ρ_j per entry of d (0 where none)): with the QP's
+    solution d, λ_b + ρ_j (d_j − c_j) are the unmodified QP's bound multipliers.
     """
     N, nv = ev.H.shape[0], ev.H.shape[1]
     candidates = []
@@ -91,12 +118,28 @@ def exact_qp_hessian(ev: Evaluation, b: np.ndarray, q: np.ndarray, nu: np.ndarra
         gnN = sum(2.0 * v * JN.T @ JN for v, JN in zip(nu, ev.cone_JN))
         candidates.append((ev.H - gn, ev.HN - gnN))
     candidates.append((ev.H, ev.HN))
-    for i, (H, HN) in enumerate([] if mirror else candidates):
-        out = riccati_convexify(H, HN, ev.A, ev.B, b, floor)
-        if out is not None:
-            Ht, HtN, dq, Ps = out
-            qt = q.copy()
-            qt[: N * nv] += dq
-            return Ht, HtN, qt, Ps, i
+    rhos = [0.0]
+    if active is not None and np.any(active):
+        diag = max(1.0, float(np.max(np.abs(np.diagonal(ev.H, axis1=1, axis2=2)))),
+                   float(np.max(np.abs(np.diag(ev.HN)))))
+        rhos = [r * diag for r in ACTIVE_RHO]
+        centre = np.zeros_like(q) if centre is None else centre
+    for i, (H0, HN0) in enumerate([] if mirror else candidates):
+        for rho in rhos:
+            H, HN, qa = active_curvature(H0, HN0, q, active, centre, rho) if rho else (H0, HN0, q)
+            out = riccati_convexify(H, HN, ev.A, ev.B, b, floor)
+            if out is not None:
+                Ht, HtN, dq, Ps = out
+                qt = qa.copy()
+                qt[: N * nv] += dq
+                return Ht, HtN, qt, Ps, i, _penalty(active, rho, q)
     H, HN = candidates[-1]
-    return convexify_blocks(H, how, floor), convexify_blocks(HN, how, floor), q, None, len(candidates)
+    qm = q
+    if rhos[0]:
+        H, HN, qm = active_curvature(H, HN, q, active, centre, rhos[0])
+    return (convexify_blocks(H, how, floor), convexify_blocks(HN, how, floor), qm, None, len(candidates),
+            _penalty(active, rhos[0], q))
+
+
+def _penalty(active: np.ndarray | None, rho: float, q: np.ndarray) -> np.ndarray:
+    return np.where(active, rho, 0.0) if rho and active is not None else np.zeros_like(q)

@@ -25,6 +25,9 @@ if TYPE_CHECKING:
     from solvers.sqp import SQPOptions
 
 
+ACTIVE_GAP = 1e-7  # a bound within this (relative to max(1, |bound|)) of w counts as active in the convexification
+
+
 def _multipliers(a: np.ndarray | None, shape: tuple) -> np.ndarray:
     if a is None or np.shape(a) != shape or not np.all(np.isfinite(a)):
         return np.zeros(shape)
@@ -128,18 +131,36 @@ class Iteration:
     def _assemble(self, b: np.ndarray, mirror: bool = False) -> tuple[QPData, np.ndarray | None, int]:
         """The QP at w with equality right-hand side b: (data, Riccati P_k or None, convexified stages)."""
         ev, model, data, o = self.ev, self.data.model, self.data, self.o
+        lb, ub = model.lbw - self.w, model.ubw - self.w
         if self.exact:
-            H, HN, qt, Ps, n_mod = exact_qp_hessian(ev, b, self.q, self.nu, self.cones if self.use_cone else (),
-                                                    o.convexify, o.min_eig, mirror)
+            active, centre = self._active_bounds(lb, ub)
+            H, HN, qt, Ps, n_mod, pen = exact_qp_hessian(ev, b, self.q, self.nu, self.cones if self.use_cone else (),
+                                                         o.convexify, o.min_eig, mirror, active, centre)
+            self.active_pen = (pen, centre)
         else:
             H, HN, qt, Ps, n_mod = ev.H, ev.HN, self.q, None, 0
-        qp_data = QPData(H=H, HN=HN, q=qt, A=ev.A, B=ev.B, b=b.ravel(), lb=model.lbw - self.w, ub=model.ubw - self.w)
+            self.active_pen = None
+        qp_data = QPData(H=H, HN=HN, q=qt, A=ev.A, B=ev.B, b=b.ravel(), lb=lb, ub=ub)
         if self.use_cone:
             qp_data.cone_r, qp_data.cone_J, qp_data.cone_JN = ev.cone_r, ev.cone_J, ev.cone_JN
             qp_data.cone_t = [float(np.sqrt(max(d, 0.0))) for d in data.delta]
         elif data.bounded:
             qp_data.lin_g, qp_data.lin_h = ev.G[list(data.bounded)], data.delta - ev.J[list(data.bounded)]
         return qp_data, Ps, n_mod
+
+    def _active_bounds(self, lb: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(mask, d_j there): the bounds w sits on (within ACTIVE_GAP) whose multiplier does not push it off.
+
+        Equal bounds (a terminal set z_N = z̄) are always active.
+        """
+        model, lam_b = self.data.model, self.lam_b
+        tol = ACTIVE_GAP * np.maximum(1.0, np.abs(np.where(np.isfinite(model.lbw), model.lbw, 0.0)))
+        tol_u = ACTIVE_GAP * np.maximum(1.0, np.abs(np.where(np.isfinite(model.ubw), model.ubw, 0.0)))
+        fixed = model.lbw == model.ubw
+        at_lb = np.isfinite(lb) & (-lb <= tol) & ((lam_b <= 0.0) | fixed)
+        at_ub = np.isfinite(ub) & (ub <= tol_u) & ((lam_b >= 0.0) | fixed) & ~at_lb
+        centre = np.where(at_lb, np.where(np.isfinite(lb), lb, 0.0), np.where(at_ub, np.where(np.isfinite(ub), ub, 0.0), 0.0))
+        return at_lb | at_ub, centre
 
     def _solve_subproblem(self) -> tuple[QPSolution, np.ndarray | None] | None:
         """(QP solution, Riccati P_k or None); None where the cone QP failed and the linearised bound takes over."""
@@ -172,12 +193,25 @@ class Iteration:
 
     # -- the step -------------------------------------------------------------------------
     def _multipliers_of(self, sol: QPSolution, Ps: np.ndarray | None) -> np.ndarray:
-        """The equality multipliers y of the unmodified QP (the Riccati transformation shifts them by P_k d_z,k)."""
+        """The equality multipliers y of the unmodified QP (the Riccati transformation shifts them by −P_k d_z,k)."""
         model = self.data.model
         y = sol.y.reshape(model.N + 1, model.nx)
         if Ps is not None:
-            y = y + np.einsum("kij,kj->ki", Ps, sol.d[model.iz])
+            # The moved terms ½ d_z,kᵀ P_k d_z,k have gradient −P_k d_z,k on the rows of z_k (k = 0 … N):
+            # Jcᵀ μ with μ_k = −P_k d_z,k, so the unmodified QP's multipliers are y − P_k d_z,k.
+            y = y - np.einsum("kij,kj->ki", Ps, sol.d[model.iz])
         return y
+
+    def _bound_multipliers_of(self, sol: QPSolution) -> np.ndarray:
+        """The bound multipliers of the unmodified QP: λ_b + ρ_j (d_j − c_j) on the active bounds' curvature.
+
+        Zero change where the QP kept those bounds active; where it left one, the multiplier has the
+        sign that says so (and the next iteration no longer treats the bound as active).
+        """
+        if self.active_pen is None:
+            return sol.lam_b
+        pen, centre = self.active_pen
+        return sol.lam_b + pen * (sol.d - centre)
 
     def _step_length(self, sol: QPSolution, Ps: np.ndarray | None) -> tuple[float, QPSolution] | None:
         """(α, the QP solution stepped along: the correction's if taken); None where the line search failed."""
@@ -206,7 +240,7 @@ class Iteration:
         w[model.iz[0]] = self.data.x0  # d_z0 = 0 up to the QP's rounding: keep z_0 = x̂ exact
         self.w, self.alpha = w, alpha
         self.lam = self.lam + alpha * (y - self.lam)
-        self.lam_b = self.lam_b + alpha * (sol.lam_b - self.lam_b)
+        self.lam_b = self.lam_b + alpha * (self._bound_multipliers_of(sol) - self.lam_b)
         self.nu = np.maximum(self.nu + alpha * (sol.nu - self.nu), 0.0)
 
     def _finish_rti(self) -> None:
