@@ -24,16 +24,18 @@ additions: they change no trajectory and no cost.
   multipliers). SLSQP's QP multiplier of J_1 ≤ δ at its last iterate is in the stats
   (``slsqp_nu``), not in ``nu``: it is within about 1e-3 of the exact ν (finite-difference
   gradients), so Theorem 1 takes the ν estimated from the problem (bench/kkt.py) instead.
-* **Accuracy** (``agreement_tol = 1e-4``): SLSQP's ftol is absolute and its gradients finite
-  differences, so it stops where the objective no longer changes by ftol (default 1e-4 against
-  objectives of 1e2 to 1e5). Against IPOPT at tol 1e-10 on the built-in scenarios (N = 4 and 10,
-  cold and warm, WS and both LO stages, and every 20th state of the paper-ws closed loop) the
-  relative objective gaps were 1e-9 to 6e-5; the KKT residual from the problem 1e-6 to 7e-2
-  (the objective is flat along some inputs, which finite differences do not resolve). About one
-  solve in ten ends in SLSQP's "Positive directional derivative for linesearch" (success False),
-  usually next to the optimum; a smaller ftol makes that more frequent, not the answer better.
-* **time_limit**: checked in scipy's per-iteration ``callback``, which stops the solve
-  (status ``timeout``); one iteration can run past it.
+* **Tolerance**: SLSQP's ftol is absolute (on the change of the objective and on its
+  optimality measures), and the objectives range from 1e-3 (LO stage 1 near the path) to 1e5
+  (WS far from it). The option ``ftol`` is relative: a pass runs at ftol·max(1, |f|), f the
+  objective where it starts; when a pass ends below a tenth of that (a cold start far from the
+  optimum), it is run again from where it ended, at most ``MAX_PASSES`` times (stat ``passes``).
+* **Accuracy** (``agreement_tol = 1e-4``): the gradients are finite differences (scipy's
+  default step), so SLSQP resolves the objective only to about 1e-9 of its size and the
+  directions along which it is flat not at all: against IPOPT at tol 1e-10 the relative
+  objective gaps are about 1e-9 to 1e-5 (see the report of the change for the measurements),
+  the KKT residual computed from the problem 1e-6 to 1e-1. Some solves end in SLSQP's
+  "Positive directional derivative for linesearch" (success False), usually next to the
+  optimum; a smaller ftol makes that more frequent, not the answer better.
 
 python-control warns when scipy fails and prints a summary unless told not to; both are off.
 """

@@ -98,6 +98,8 @@ class Backend:
     # Names of native libraries it loads that clash with another backend's in one process (e.g. two builds
     # of libhpipm); the comparison runs such backends in worker processes of their own.
     process_conflicts: tuple[str, ...] = ()
+    closed_loop_only: bool = False  # a real-time-iteration backend: no converged single solves
+    build_s: float = 0.0  # typical seconds to build code for a new problem structure (generated C), measured
 
     def availability(self) -> str | None:
         """None where the backend can run here, else why it cannot."""
@@ -205,7 +207,7 @@ def reference() -> Configuration:
 
 
 def configurations_of(b: Backend) -> list[Configuration]:
-    return [Configuration(b.name, b)] + [
+    return [Configuration(b.name, b, closed_loop_only=b.closed_loop_only)] + [
         Configuration(f"{b.name}-{v.suffix}", b, dict(v.options), v.closed_loop_only, v.approximate)
         for v in b.variants]
 

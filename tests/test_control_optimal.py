@@ -36,7 +36,7 @@ def _agrees(pb, z0, P, scal, r, ref):
     np.testing.assert_array_equal(r.Z[0], z0)
     np.testing.assert_allclose(r.Z, pb.ocp.rollout(z0, r.U), atol=1e-12)  # single shooting: Z is the rollout
     assert np.all(r.U >= pb.ocp.lbu - 1e-9) and np.all(r.U <= pb.ocp.ubu + 1e-9)
-    assert {"cost_evaluations", "constraint_evaluations", "simulations", "bound_violation"} <= set(r.stats)
+    assert {"cost_evaluations", "constraint_evaluations", "simulations", "bound_violation", "passes"} <= set(r.stats)
     assert set(r.stats) <= set(RECORD.stats)
 
 
@@ -104,9 +104,9 @@ def test_record():
     assert caps.objective_bounds and caps.state_bounds and not caps.multipliers and not caps.rti
     assert RECORD.compare_steps is not None and 0 < RECORD.compare_steps <= 20
     assert set(RECORD.stats) == {"cost_evaluations", "constraint_evaluations", "simulations", "bound_violation",
-                                 "slsqp_nu"}
+                                 "passes", "slsqp_nu"}
     assert not RECORD.default and RECORD.not_default  # seconds per solve: only when named
-    assert RECORD.options.has("time_limit") and not RECORD.options.has("tol")  # ftol is SLSQP's, absolute
+    assert RECORD.options.has("time_limit") and not RECORD.options.has("tol")  # ftol: SLSQP's, scaled by |f|
 
 
 def test_module_imports_without_control():

@@ -23,7 +23,8 @@ from solvers import configurations
 
 CASES = int(os.environ.get("MOMPC_FUZZ_CASES", "100"))
 STEPS = 30
-LABELS = [c.label for c in configurations()]
+# Backends that generate and compile code per problem structure (seconds each) would spend the run building.
+LABELS = [c.label for c in configurations() if c.backend.build_s < 5.0 and c.backend.compare_steps is None]
 COUNTS: Counter = Counter()
 
 PATHS = st.one_of(

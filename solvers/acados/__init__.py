@@ -158,6 +158,7 @@ register(Backend(
     unavailable=install.unavailable,
     stats=STATS,
     process_conflicts=PROCESS_CONFLICTS,
+    build_s=20.0,  # generate, make and link: 10-30 s per structure on a loaded 2-core machine, then cached
 ))
 
 register(Backend(
@@ -171,4 +172,6 @@ register(Backend(
     unavailable=install.unavailable,
     stats=STATS,
     process_conflicts=PROCESS_CONFLICTS,
+    closed_loop_only=True,
+    build_s=20.0,
 ))
