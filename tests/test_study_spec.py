@@ -77,7 +77,7 @@ def test_generated_scenario_files_are_scenarios(tmp_path):
     """Every generated scenario, written out, parses to the scenario the run used; plant-only settings say so."""
     spec = parse_spec(builtin_test_set("standard"))
     points = spec.points()
-    assert len(points) == 63 and len(spec.runs()) == 63 * len(spec.solvers)
+    assert len(points) == 93 and len(spec.runs()) == 93 * len(spec.solvers)
     families = {p.family for p in points}
     assert {"paths", "initial", "horizon", "ws-beta", "lo-epsilon", "presets", "current", "mismatch", "noise"} <= families
     for p in points:
@@ -112,6 +112,7 @@ def test_generated_scenario_files_are_scenarios(tmp_path):
     ('[options.ipopt]\nnope = 1', "options.ipopt.nope"),
     ('[options.ipopt]\ntol = 5.0', "options.ipopt.tol"),
     ('[[family]]\ngrid = {"mpc.horizon" = [10]}', "family[0].name"),
+    ('[grid]\n"mpc.horizon" = [10, 10]', "grid"),
 ])
 def test_bad_specs_name_their_key(tmp_path, capsys, text, field):
     with pytest.raises(ScenarioError) as info:

@@ -28,7 +28,8 @@ BIASED = {"pmp-newton", "pmp-cgmres"}  # log-barrier bias: 1e-4 relative
 UNCHECKED = {"sqp-cvxpy-osqp"}  # fails LO stage 1 (see the module docstring)
 BARRIER = {"gamma": 1e-8}
 SCENARIOS = ["paper-ws", "circle-ws"]
-OTHERS = [n for n, b in backends().items() if b.availability() is None and n != "ipopt" and n not in UNCHECKED]
+OTHERS = [n for n, b in backends().items()
+          if b.availability() is None and not b.closed_loop_only and n != "ipopt" and n not in UNCHECKED]
 
 
 def rtol(backend: str) -> float:

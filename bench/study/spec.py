@@ -198,6 +198,15 @@ class StudySpec:
             raise ScenarioError("grid", f"gives {len(runs)} runs; at most {MAX_RUNS}")
         return runs
 
+    def check_distinct(self, points: list[ScenarioPoint]) -> None:
+        """Two equal scenarios in one family (a grid value given twice) would be one run: an error."""
+        seen: dict[tuple[str, str], ScenarioPoint] = {}
+        for p in points:
+            first = seen.setdefault((p.family, p.scenario_id), p)
+            if first is not p:
+                raise ScenarioError("grid", f"family {p.family!r}: scenarios {first.index} and {p.index} are the "
+                                            f"same scenario ({canonical(p.values)}); give each value once")
+
 
 def resolve_options(label: str, given: dict, where: str = "options", reference: bool = False) -> dict:
     """Every option of the configuration's backend: its own (the reference's), then ``given`` (validated)."""
@@ -213,14 +222,15 @@ def resolve_options(label: str, given: dict, where: str = "options", reference: 
 
 def make_run(point: ScenarioPoint, label: str, options: dict, steps: int, time_limit_s: float, repeat: int,
              role: str = "study") -> RunSpec:
-    """One run; its key hashes the resolved scenario, plant, configuration label, resolved options, steps, repeat.
+    """One run; its key hashes the family, resolved scenario, plant, configuration label, resolved options, steps
+    and repeat (a scenario in two families is two runs: each family's tables are complete).
 
     ``role = "reference"``: the reference configuration (solvers.reference(), label ``label``), the
     yardstick of a comparison's same-answer check.
     """
     resolved = resolve_options(label, options, reference=role == "reference")
-    key = digest({"scenario": point.scenario, "plant": point.plant, "solver": label, "options": resolved,
-                  "steps": steps, "repeat": repeat}, 20)
+    key = digest({"family": point.family, "scenario": point.scenario, "plant": point.plant, "solver": label,
+                  "options": resolved, "steps": steps, "repeat": repeat}, 20)
     return RunSpec(key, point, label, dict(options), resolved, steps, time_limit_s, repeat, role)
 
 
@@ -365,7 +375,7 @@ def parse_spec(data: dict, default_name: str = "study", relative_to: Path | None
                      {k: dict(v) for k, v in options.items()}, families, source=copy.deepcopy(data))
     for fam in families:  # check every table's form now; every value when expanded
         _check_family(fam)
-    spec.points()  # every generated scenario is validated here (bad values name their spec key)
+    spec.check_distinct(spec.points())  # every generated scenario is validated here (bad values name their key)
     return spec
 
 

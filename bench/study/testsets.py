@@ -22,7 +22,7 @@ current        constant current 0.1 / 0.3 m/s toward +y (90°, across the path's
                and toward −x (180°, against the motion): the plant only
 mismatch       every plant coefficient × 0.8 / 1.2 against the model's: the plant only
 noise          seeded Gaussian noise on the measured state, σ = NOISE_SIGMA, seeds 1 / 2 / 3
-random         10 seeded draws: path type, offset U[0, 3] m, heading error U[−π, π], β logU[0.1, 10]
+random         40 seeded draws: path type, offset U[0, 3] m, heading error U[−π, π], β logU[0.1, 10]
 =============  ==========================================================================
 
 The robustness families (current, mismatch, noise) change the plant only; ``mompc simulate`` of
@@ -58,7 +58,7 @@ def _smoke() -> dict:
 
 def _standard() -> dict:
     return {
-        "study": {"name": "standard", "base": "paper-ws", "steps": 200, "time_limit_s": 300, "seed": 0},
+        "study": {"name": "standard", "base": "paper-ws", "steps": 200, "time_limit_s": 600, "seed": 0},
         "family": [
             {"name": "paths", "set": {"start.offset": 0.5},
              "grid": {"path.type": PATHS, "mpc.formulation": ["ws", "lo"]}},
@@ -73,7 +73,7 @@ def _standard() -> dict:
             {"name": "current", "grid": {"plant.current": [0.1, 0.3], "plant.current_direction": [90.0, 180.0]}},
             {"name": "mismatch", "grid": {"plant.mismatch": [-0.2, 0.2]}},
             {"name": "noise", "set": {"plant.noise": NOISE_SIGMA}, "grid": {"plant.noise_seed": [1, 2, 3]}},
-            {"name": "random", "random": {"draws": 10, "path.type": {"choice": PATHS},
+            {"name": "random", "random": {"draws": 40, "path.type": {"choice": PATHS},
                                           "start.offset": {"uniform": [0.0, 3.0]},
                                           "start.heading_error": {"uniform": [-PI, PI]},
                                           "mpc.beta": {"loguniform": [0.1, 10.0]}}},

@@ -38,7 +38,7 @@ def convexify_blocks(H: np.ndarray, how: str, floor: float) -> np.ndarray:
 
 
 def riccati_convexify(H: np.ndarray, HN: np.ndarray, A: np.ndarray, B: np.ndarray, b: np.ndarray,
-                      floor: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+                      floor: float, project: str | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """Stage blocks made positive definite without changing the QP on its feasible set.
 
     The sparsity-preserving convexification of Verschueren et al. (2017): with e_{k+1} =
@@ -50,6 +50,11 @@ def riccati_convexify(H: np.ndarray, HN: np.ndarray, A: np.ndarray, B: np.ndarra
     condensed (reduced) Hessian is: the exact Hessian is kept wherever the QP is convex on its
     feasible set. The equality multipliers of the modified QP exceed the unmodified one's by P_k d_z,k.
     Returns (H̃, H̃_N, Δq, P (N+1, nx, nx)), or None where some M_uu,k is not positive definite.
+
+    ``project`` ("mirror" or "clip"): where M_uu,k is not positive definite, its eigenvalues are
+    mirrored (|λ|) or clipped, floored at ``floor``, and the recursion goes on (Verschueren et al.'s
+    projection): the QP is then the original one with H_uu,k + Δ_k, Δ_k ⪰ 0 at those stages only,
+    the exact Hessian everywhere else (never None).
     """
     N, nx = A.shape[0], A.shape[1]
     eye = floor * np.eye(nx)
@@ -65,7 +70,12 @@ def riccati_convexify(H: np.ndarray, HN: np.ndarray, A: np.ndarray, B: np.ndarra
         Muz = M[nx:, :nx]
         chol, K, info = _dposv(M[nx:, nx:], Muz, lower=1)
         if info != 0 or np.min(np.diagonal(chol)) ** 2 < floor:
-            return None
+            if project is None:
+                return None
+            w, V = np.linalg.eigh(M[nx:, nx:])
+            w = np.maximum(np.abs(w) if project == "mirror" else w, floor)
+            M[nx:, nx:] = (V * w) @ V.T
+            K = np.linalg.solve(M[nx:, nx:], Muz)
         P = M[:nx, :nx] - Muz.T @ K - eye
         P = Ps[k] = 0.5 * (P + P.T)  # rounding would make the recursion drift from symmetry
         M[:nx, :nx] -= P
@@ -74,6 +84,8 @@ def riccati_convexify(H: np.ndarray, HN: np.ndarray, A: np.ndarray, B: np.ndarra
     return Ht, eye.copy(), dq.ravel(), Ps
 
 
+SHIFTS = ()
+PROJECT = True
 ACTIVE_RHO = (1.0, 1e3, 1e6)  # curvature on the active bounds, relative to the Hessian's diagonal: tried in turn
 
 
@@ -104,7 +116,9 @@ def exact_qp_hessian(ev: Evaluation, b: np.ndarray, q: np.ndarray, nu: np.ndarra
     With a cone, the cone itself carries ν · 2 J_rᵀ W J_r of the bounded objective: the blocks
     should hold the rest. When that rest is not convex on the feasible set, the blocks keep the
     whole Lagrangian Hessian (the cone's curvature then counts twice: a safe, slower step), and
-    when even that is not, each block is mirrored (or clipped: ``how``). ``active`` (a mask over d)
+    when even that is not, the recursion projects M_uu,k where it must (riccati_convexify's
+    ``project``); ``mirror`` asks for every block mirrored (or clipped: ``how``) instead, the retry
+    of a QP that failed numerically. ``active`` (a mask over d)
     marks the bounds held active at w, d_j = ``centre``_j: they get the curvature of
     active_curvature (ρ = ACTIVE_RHO × the Hessian's largest diagonal entry, the next where the
     recursion still fails), which leaves the QP's solution unchanged while they stay active.
@@ -137,6 +151,25 @@ def exact_qp_hessian(ev: Evaluation, b: np.ndarray, q: np.ndarray, nu: np.ndarra
     qm = q
     if rhos[0]:
         H, HN, qm = active_curvature(H, HN, q, active, centre, rhos[0])
+    if not mirror and SHIFTS:
+        # Not convex on the feasible set: IPOPT's inertia correction, H + δI with the smallest δ that
+        # makes the recursion succeed (δ relative to the largest diagonal entry).
+        scale = max(1.0, float(np.max(np.abs(np.diagonal(H, axis1=1, axis2=2)))))
+        eye_v, eye_x = np.eye(nv), np.eye(HN.shape[0])
+        for shift in SHIFTS:
+            out = riccati_convexify(H + shift * scale * eye_v, HN + shift * scale * eye_x, ev.A, ev.B, b, floor)
+            if out is not None:
+                Ht, HtN, dq, Ps = out
+                qt = qm.copy()
+                qt[: N * nv] += dq
+                return Ht, HtN, qt, Ps, len(candidates), _penalty(active, rhos[0], q)
+    if not mirror and PROJECT:
+        # Not convex on the feasible set: the Riccati recursion with M_uu,k projected where it must be
+        # (the exact Hessian elsewhere), rather than every block mirrored.
+        Ht, HtN, dq, Ps = riccati_convexify(H, HN, ev.A, ev.B, b, floor, how)
+        qt = qm.copy()
+        qt[: N * nv] += dq
+        return Ht, HtN, qt, Ps, len(candidates), _penalty(active, rhos[0], q)
     return (convexify_blocks(H, how, floor), convexify_blocks(HN, how, floor), qm, None, len(candidates),
             _penalty(active, rhos[0], q))
 

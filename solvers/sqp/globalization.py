@@ -19,7 +19,12 @@ ARMIJO = 1e-4
 TINY_STEP = 1e-11  # relative to the iterate: below it, a step is taken without line search
 MEMORY = 4  # ℓ1 merit: non-monotone reference, the worst merit of the last MEMORY accepted iterates
 GAMMA_THETA, GAMMA_PHI, S_THETA, S_PHI = 1e-5, 1e-5, 1.1, 2.3  # the filter's constants, as in IPOPT
-THETA_MAX = 1e4  # relative to max(1, θ_0), as IPOPT
+# The filter's envelope θ ≤ THETA_MAX·max(1, θ_0). IPOPT's factor 1e4 assumes scaled constraints; here θ is
+# the ℓ1 sum of raw dynamics defects of O(1) states, and from a rolled-out cold start (θ_0 ≈ 0) 1e4 let the
+# first full step through to yaw rates of 10-14 rad/s (the linearisation at r = 0 has no quadratic damping),
+# where RK4 at dt = 0.1 is unstable (∂r_{k+1}/∂r_k ~ 1e3): the next QP's feasible points are ~1e11 and both
+# QP solvers report it primal infeasible (measured on 17 of 34 off-path cold starts; HiGHS finds it feasible).
+THETA_MAX = 10.0
 BOUND_EXCESS = 1.0  # see Filter.search
 BACKTRACKS = 40
 
@@ -27,8 +32,11 @@ BACKTRACKS = 40
 def trial(data: SolveData, w: np.ndarray, d: np.ndarray, alpha: float, s_b) -> tuple:
     """(f, θ, g, J) at w + αd: objective, violation ‖g‖₁ + Σ s_b max(0, J_j − δ_j), defects, objectives."""
     model = data.model
-    J, F = model.values(w + alpha * d, data.P)
-    Z = (w + alpha * d)[model.iz]
+    # The point the step would take: inside the (linear) bounds, as Iteration._take_step keeps it, so that
+    # a step beyond a bound (the elastic QP's, or a QP's rounding) is judged by the defects it leaves.
+    wt = np.clip(w + alpha * d, model.lbw, model.ubw)
+    J, F = model.values(wt, data.P)
+    Z = wt[model.iz]
     g = np.vstack([Z[:1] - data.x0, Z[1:] - F])
     return float(data.c @ J), violation(J, g, data.bounded, data.delta, s_b), g, J
 

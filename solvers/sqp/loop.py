@@ -10,6 +10,7 @@ is below ``cone_switch`` after a full step, or when the cone QP fails numericall
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -20,11 +21,14 @@ from solvers.sqp.globalization import TINY_STEP, Filter, l1_line_search
 from solvers.sqp.kkt import kkt_residual, objective_scaling
 from solvers.sqp.model import Evaluation, SolveData
 from solvers.sqp.qp import QPData, QPSolution
+from solvers.sqp.qp.elastic import solve_elastic
 
 if TYPE_CHECKING:
     from solvers.sqp import SQPOptions
 
 
+ELASTIC_MU = 100.0  # the elastic penalty μ relative to max(1, ‖∇f‖∞, ‖λ‖∞, ‖ν‖∞)
+ELASTIC_SLACK = 1e-9  # linearised infeasibility Σ slacks below which the next subproblem is the plain QP
 ACTIVE_GAP = 1e-7  # a bound within this (relative to max(1, |bound|)) of w counts as active in the convexification
 
 
@@ -38,7 +42,7 @@ class Iteration:
     """The state of one solve (iterate, multipliers, filter, counters, timers) and its steps."""
 
     def __init__(self, options: "SQPOptions", exact: bool, data: SolveData, qp, qp_local, cones: tuple,
-                 guess: Guess, capture: list | None, trace: list) -> None:
+                 guess: Guess, capture: list | None, trace: list, qp_kind: str = "clarabel") -> None:
         self.o, self.exact, self.data = options, exact, data
         self.qp, self.qp_local, self.cones = qp, qp_local, cones
         self.capture, self.trace = capture, trace
@@ -50,6 +54,8 @@ class Iteration:
         self.alpha, self.n_modified, self.n_acceptable = 0.0, 0, 0
         self.filter = Filter()
         self.use_cone = bool(cones)
+        self.qp_kind = qp_kind
+        self.elastic, self.elastic_mu, self.elastic_slack, self.n_elastic = False, 0.0, 0.0, 0
         self.t_eval = self.t_qp = self.t_conv = 0.0
         self.deadline = time.perf_counter() + options.time_limit if options.time_limit > 0 else np.inf
         self._start(guess)
@@ -128,8 +134,11 @@ class Iteration:
         return self.it >= (1 if self.rti else o.max_iter)
 
     # -- the subproblem -------------------------------------------------------------------
-    def _assemble(self, b: np.ndarray, mirror: bool = False) -> tuple[QPData, np.ndarray | None, int]:
-        """The QP at w with equality right-hand side b: (data, Riccati P_k or None, convexified stages)."""
+    def _assemble(self, b: np.ndarray, mirror: bool = False, linear: bool = False) -> tuple[QPData, np.ndarray | None, int]:
+        """The QP at w with equality right-hand side b: (data, Riccati P_k or None, convexified stages).
+
+        ``linear``: the objective bounds as linearised rows even where the cone is in use (elastic mode).
+        """
         ev, model, data, o = self.ev, self.data.model, self.data, self.o
         lb, ub = model.lbw - self.w, model.ubw - self.w
         if self.exact:
@@ -141,7 +150,7 @@ class Iteration:
             H, HN, qt, Ps, n_mod = ev.H, ev.HN, self.q, None, 0
             self.active_pen = None
         qp_data = QPData(H=H, HN=HN, q=qt, A=ev.A, B=ev.B, b=b.ravel(), lb=lb, ub=ub)
-        if self.use_cone:
+        if self.use_cone and not linear:
             qp_data.cone_r, qp_data.cone_J, qp_data.cone_JN = ev.cone_r, ev.cone_J, ev.cone_JN
             qp_data.cone_t = [float(np.sqrt(max(d, 0.0))) for d in data.delta]
         elif data.bounded:
@@ -170,6 +179,10 @@ class Iteration:
         self.n_modified += n_mod
         self.t_conv += time.perf_counter() - t0
         qp = self.qp_now = self.qp if self.use_cone or not self.cones else self.qp_local
+        if self.elastic:  # the last subproblem was infeasible: elastic until its slacks vanish
+            elastic = self._solve_elastic()
+            if elastic is not None:
+                return elastic, None
         sol = qp.solve(qp_data)
         if self.capture is not None:  # for cross-checks of the QP layer
             self.capture.append((qp.s, qp_data, sol))
@@ -182,7 +195,37 @@ class Iteration:
             qp_data, Ps, _ = self._assemble(-self.ev.g, mirror=True)
             sol = qp.solve(qp_data)
             self.t_qp += sol.time_s
+        if not sol.success and not self.rti:
+            # No feasible point of the linearisation (or the solver could not find one): the elastic QP.
+            elastic = self._solve_elastic()
+            if elastic is not None:
+                return elastic, None
         return sol, Ps
+
+    def _solve_elastic(self) -> QPSolution | None:
+        """The Sℓ1QP (solvers/sqp/qp/elastic.py) at w with mirrored blocks; sets self.elastic, None where it fails.
+
+        μ = max(previous μ, ELASTIC_MU · max(1, ‖∇f‖∞, ‖λ‖∞, ‖ν‖∞)), never decreased within a solve.
+        """
+        data = self.data
+        qp_data, _, _ = self._assemble(-self.ev.g, mirror=True, linear=True)
+        self.elastic_mu = max(self.elastic_mu, ELASTIC_MU * max(1.0, float(np.max(np.abs(self.q))),
+                                                                float(np.max(np.abs(self.lam), initial=0.0)),
+                                                                float(np.max(np.abs(self.nu), initial=0.0))))
+        s = replace(self.qp_now.s, cone_sizes=(), n_linear=len(data.bounded))
+        tol = self.o.qp_tol or max(1e-10, min(1e-9, 0.1 * self.o.tol))
+        sol, slack = solve_elastic(self.qp_kind, s, qp_data, self.elastic_mu, self.scale[1], tol,
+                                   max(self.o.qp_max_iter, 500))
+        self.t_qp += sol.time_s
+        if self.capture is not None:
+            self.capture.append((s, qp_data, sol))
+        self.n_elastic += 1
+        if not sol.success:
+            self.elastic = False
+            return None
+        self.elastic = slack > ELASTIC_SLACK
+        self.elastic_slack = slack
+        return sol
 
     def _correction(self, g_trial: np.ndarray) -> QPSolution | None:
         """Second-order correction: the QP again with the defects at w + d subtracted."""
@@ -217,11 +260,16 @@ class Iteration:
         """(α, the QP solution stepped along: the correction's if taken); None where the line search failed."""
         if self.rti:
             return 1.0, sol
+        elastic = sol.status.startswith("elastic")
+        if elastic and self.elastic and np.max(np.abs(sol.d)) <= TINY_STEP * (1.0 + np.max(np.abs(self.w))):
+            self.status = f"locally_infeasible: elastic step vanishes at linearised violation {self.elastic_slack:.1e}"
+            return None
         y = self._multipliers_of(sol, Ps)
         self.mu = max(self.mu, 1.1 * max(np.max(np.abs(y), initial=0.0), np.max(sol.nu, initial=0.0)) + 1e-8)
         t0 = time.perf_counter()
         if self.o.globalization == "filter":
-            alpha, sol = self.filter.search(self.data, self.w, sol, self.ev, self.q, self.scale, self._correction)
+            alpha, sol = self.filter.search(self.data, self.w, sol, self.ev, self.q, self.scale,
+                                            None if elastic else self._correction)
         else:
             alpha, self.history = l1_line_search(self.data, self.w, sol.d, self.ev, self.q, self.mu, self.history)
         self.t_eval += time.perf_counter() - t0

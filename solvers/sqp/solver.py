@@ -88,7 +88,8 @@ class SQPSolver:
                                        time.perf_counter() - start)
         data = SolveData(model, x0, P, np.asarray(scal.weights, dtype=float), bounded, delta)
         self.trace = []
-        run = Iteration(self.options, self.exact, data, qp, qp_local, cones, guess, self.capture, self.trace)
+        run = Iteration(self.options, self.exact, data, qp, qp_local, cones, guess, self.capture, self.trace,
+                        self.qp_kind)
         run.run()
         return self._result(run, start, build_s)
 
