@@ -267,8 +267,7 @@ def same_answer_table(study: Study) -> pd.DataFrame | None:
     for family, fam in runs.groupby("family", sort=False):
         ref = fam[fam["role"] == "reference"].sort_values("repeat")
         ref_traj = _trajectory(study.folder, ref["trajectory"].iloc[0]) if len(ref) else None
-        ipopt = fam[fam["solver"] == "ipopt"]
-        ipopt_median = float(np.nanmedian(_num(ipopt["median_solve_ms"]))) if len(ipopt) else math.nan
+        ref_median = float(np.nanmedian(_num(ref["median_solve_ms"]))) if len(ref) else math.nan
         for solver, g in fam.groupby("solver", sort=False):
             timed = g[g["repeat"].notna()]
             dist = math.inf
@@ -289,7 +288,7 @@ def same_answer_table(study: Study) -> pd.DataFrame | None:
                 "first_step_ms": float(np.nanmedian(_num(g["first_solve_ms"]))) if med_f.size else math.nan,
                 "failed_steps": int(np.nanmax(_num(g["failed_steps"]))) if len(g) else 0,
                 "statuses": ", ".join(f"{n} {s}" for s, n in g["status"].value_counts().items()),
-                "speedup_vs_ipopt": ipopt_median / median if median and math.isfinite(median) else math.nan,
+                "speedup_vs_reference": ref_median / median if median and math.isfinite(median) else math.nan,
                 "rms_path_error_m": float(np.nanmedian(_num(g["rms_path_error"]))),
             })
     df = pd.DataFrame(out)
@@ -317,8 +316,8 @@ def verdict(study: Study, recs: pd.DataFrame, same: pd.DataFrame | None) -> list
                 fastest = ok.iloc[0]
                 sentence += (f"; the fastest of them is {fastest['solver']} ({_fmt_ms(fastest['median_ms'])} median "
                              f"per step, {fastest['spread_ms']} ms over {fastest['repeats']} repeats"
-                             + (f", {fastest['speedup_vs_ipopt']:.2g}× IPOPT" if math.isfinite(
-                                 fastest['speedup_vs_ipopt']) and fastest['solver'] != 'ipopt' else "") + ")")
+                             + (f", {fastest['speedup_vs_reference']:.2g}× the reference" if math.isfinite(
+                                 fastest['speedup_vs_reference']) and not fastest['reference'] else "") + ")")
             if len(bad):
                 sentence += "; a different answer: " + ", ".join(
                     f"{r.solver} ({'diverged or incomplete' if not math.isfinite(r.distance_m) else f'{r.distance_m:.3g} m'})"
@@ -386,7 +385,7 @@ def figure_quality_speed(runs: pd.DataFrame, path: Path) -> None:
     colors = _colors(_solvers(runs))
     families = list(dict.fromkeys(runs["family"]))
     markers = "osD^v<>pP*hX"
-    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    fig, ax = plt.subplots(figsize=(9.5, 4.8))
     for row in q.itertuples():
         if not (math.isfinite(row.quality_m) and math.isfinite(row.sgm_ms)) or row.quality_m <= 0 or row.sgm_ms <= 0:
             continue
@@ -402,7 +401,7 @@ def figure_quality_speed(runs: pd.DataFrame, path: Path) -> None:
     ax.set_ylabel("RMS path error, t ≥ T/2 [m] (mean over scenarios)")
     ax.set_title("Closed-loop quality against speed (lower left is better)", fontsize=10)
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=6, ncol=2, loc="best")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -552,7 +551,7 @@ def _views(success, timing, recs, same):
     views = []
     if same is not None and not same.empty:
         cols = ["scenario", "group", "solver", "reference", "distance_m", "median_ms", "spread_ms", "p95_ms", "first_step_ms",
-                "speedup_vs_ipopt", "failed_steps", "statuses", "rms_path_error_m"]
+                "speedup_vs_reference", "failed_steps", "statuses", "rms_path_error_m"]
         views.append(("Same answer, then speed (per scenario)", same[cols]))
     if not recs.empty:
         r = _pct(recs[["family", "budget", "pick", "within_budget", "quality_m", "sgm_ms", "runner_up",

@@ -178,8 +178,9 @@ class _Built:
             qs[-1] = qs[-1] + terminal(j, Z[:, N], P[:, N])
             rows.append(ca.horzcat(*qs))
         self.accumulated = ca.Function("accumulated", [Z, U, P], [ca.vertcat(*rows) if rows else ca.SX(0, N + 1)])
-        # ∇_z V_j(z_N, p_N) (nx × nq): q_j,N carries V_j through h(z_N−1, u_N−1), so do-mpc's multiplier of the
-        # last dynamics row, mapped to the harness's sign, exceeds the ipopt backend's by Σ_j ν_j ∇V_j (mapped both ways).
+        # ∇_z V_j(z_N, p_N) (nx × nq): q_j,N carries V_j through h(z_N−1, u_N−1), so do-mpc's multiplier of
+        # the last dynamics row, in the harness's sign, exceeds the ipopt backend's by Σ_j ν_j ∇V_j (mapped both
+        # ways).
         zs, ps = ca.SX.sym("z", nx), ca.SX.sym("p", n_p)
         grads = [ca.gradient(terminal(j, zs, ps), zs) for j in bounded]
         self.terminal_gradients = ca.Function("dV", [zs, ps], [ca.horzcat(*grads) if grads else ca.SX(nx, 0)])

@@ -26,7 +26,7 @@ A spec is a TOML file (or the same dict in code, :mod:`bench.study.testsets`)::
     "start.offset" = {uniform = [0.0, 2.0]}
     "mpc.beta" = {loguniform = [0.1, 10.0]}
 
-    [[family]]                   # or several families, each with its own set/grid/random
+    [[family]]                   # instead of [grid]/[random]: families, each with its own set/grid/random
     name = "horizon"
     grid = {"mpc.horizon" = [10, 20, 40]}
 

@@ -68,9 +68,13 @@ def _forward(ocp: OCP, bounded: tuple[int, ...], bounds: InputBounds, s: SimpleN
     c_eff = s.c
     al = 0
     for i, j in enumerate(bounded):
-        mult = ca.fmax(0, s.nu[i] + s.rho * (J[j] - s.delta[i]))
+        g = J[j] - s.delta[i]
+        mult = ca.fmax(0, s.nu[i] + s.rho * g)
         c_eff = ca.vertcat(c_eff[:j], c_eff[j] + mult, c_eff[j + 1:])
-        al += (mult**2 - s.nu[i] ** 2) / (2 * s.rho)
+        # (mult² − ν²)/(2ρ), written without the difference of two ν²/(2ρ)-sized numbers: with ν ~ 3e4 and
+        # ρ = 1e-2 (LO closed loops once J1* is small) that difference loses ~1e-5 absolute, more than the
+        # decrease a Newton step predicts near the solution, and the line search failed on rounding.
+        al += ca.if_else(s.nu[i] + s.rho * g >= 0, g * (s.nu[i] + 0.5 * s.rho * g), -s.nu[i] ** 2 / (2 * s.rho))
     barrier = 0
     for k in range(ocp.N):
         barrier += _barrier(s.U[:, k], bounds.lbu, bounds.ubu)

@@ -1,7 +1,7 @@
 """Newton on the stationarity conditions H_ω(U) = 0 (17e), with the barrier homotopy.
 
-The exact Jacobian by AD (Φ's Hessian), a diagonal shift when it is not positive
-definite, the fraction-to-boundary rule (U stays strictly inside the bounds) and an
+The exact Jacobian by AD (Φ's Hessian), equilibrated, with a diagonal shift when it is not
+positive definite, the fraction-to-boundary rule (U stays strictly inside the bounds) and an
 Armijo backtracking line search on Φ. From a cold start the barrier weight decreases
 geometrically, ``gamma_init``, ``gamma_init``·``gamma_factor``, … down to γ; a warm start
 solves at γ directly. Converged: |H_ω| ≤ ``tol``·max(1, ‖∇f‖∞) (scaled with the level)
@@ -94,14 +94,25 @@ def _backtrack(fun: Functions, U: np.ndarray, d: np.ndarray, theta: Theta, gamma
 
 
 def descent_direction(Jac: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Solve (Jac + σI) d = −F, σ ≥ 0 the smallest shift (×10 from 1e-8·scale) that makes it positive definite."""
+    """Solve (Jac + σD) d = −F, D = |diag Jac|, σ ≥ 0 the smallest shift (×10 from 1e-10) that makes it positive definite.
+
+    The Jacobian is equilibrated first, S = D^{-1/2} Jac D^{-1/2} (unit diagonal), and the shift is σI on S:
+    each variable's own curvature times σ. A shift relative to the largest diagonal entry instead (the
+    barrier's γ/gap² at a nearly active bound, 1e9-1e12) swamped the model's curvature (1e-3-1) in the free
+    directions by 10-1e4: Newton degenerated to a scaled steepest descent and stalled at the iteration limit
+    0.03-50 % above the solution (measured on the off-path cold starts, the figure-eight and the waypoints).
+    """
     Jac = 0.5 * (Jac + Jac.T)  # the Hessian of Φ, symmetric up to rounding
-    scale = max(1.0, float(np.max(np.abs(np.diag(Jac)))))
+    diag = np.abs(np.diag(Jac))
+    diag = np.maximum(diag, 1e-12 * max(1.0, float(np.max(diag))))
+    s = 1.0 / np.sqrt(diag)
+    S = Jac * s[:, None] * s[None, :]
+    eye = np.eye(len(F))
     shift = 0.0
     while True:
         try:
-            L = np.linalg.cholesky(Jac + shift * np.eye(len(F)))
+            L = np.linalg.cholesky(S + shift * eye)
             break
         except np.linalg.LinAlgError:
-            shift = 1e-8 * scale if shift == 0.0 else 10.0 * shift
-    return -np.linalg.solve(L.T, np.linalg.solve(L, F))
+            shift = 1e-10 if shift == 0.0 else 10.0 * shift
+    return -s * np.linalg.solve(L.T, np.linalg.solve(L, s * F))

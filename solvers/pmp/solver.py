@@ -20,6 +20,13 @@ if TYPE_CHECKING:
     from solvers.pmp import PMPOptions
 
 
+# C/GMRES: a continuation step whose ‖H_ω‖∞ exceeds this times max(1, ‖∇f‖∞ at the start of the Newton solve
+# that began the continuation) is reported as a failure. Measured on the closed loops: paper-ws stays below
+# 1.3e-4 over 200 steps (and tracks Newton's trajectory within 3e-2); paper-lo's stage 1 passes 1e-2 at
+# step ~16 and reaches 1e2 by step 30, where x is 1.99 against 0.57 for the converged backends.
+CONTINUATION_STATIONARITY = 1e-2
+
+
 def _unsupported(ocp: OCP) -> str | None:
     """Why the PMP backends cannot solve this problem at all, or None."""
     lbx, ubx = ocp.state_bounds()
@@ -45,6 +52,7 @@ class _Outcome:
     ok: bool
     D: np.ndarray | None = None  # C/GMRES: the preconditioner's model curvature
     stats: dict[str, float] = field(default_factory=dict)
+    scale: float = 1.0  # max(1, ‖∇f‖∞) at the start of the Newton solve that began the continuation
 
 
 class PMPSolver:
@@ -94,22 +102,33 @@ class PMPSolver:
         if continuation and kept is not None and guess.lam_dyn is not None:
             out = self._update(fun, U, theta, *kept)
         else:
+            scale = max(1.0, float(np.max(np.abs(fun.gradient(U, theta)))))  # Newton's own tolerance scale
             out = self._converge(fun, U, theta, guess, continuation)
+            out.scale = scale
         finite = bool(np.all(np.isfinite(out.F)) and np.all(np.isfinite(out.Z)) and np.isfinite(out.Phi))
         if out.ok and not (finite and fun.strictly_inside(out.U)):
             out.ok, out.status = False, "non-finite or infeasible iterate"
+        if out.ok and out.status == "continuation step":
+            bound = CONTINUATION_STATIONARITY * out.scale
+            if float(np.max(np.abs(out.F))) > bound:
+                # The continuation has drifted from the solution it tracks: reported, and the next call
+                # starts over with Newton (nothing is kept for it).
+                out.ok = False
+                out.status = (f"continuation drift: ‖H_ω‖∞ = {float(np.max(np.abs(out.F))):.2e} > "
+                              f"{CONTINUATION_STATIONARITY:g}·{out.scale:.3g}")
         if out.ok and continuation:
-            memory[bounded] = (out.F, out.D)
+            memory[bounded] = (out.F, out.D, out.scale)
         out.stats.update({"stationarity": float(np.max(np.abs(out.F))) if finite else float("nan"),
                           "gamma": self.options.gamma})
         return self._result(out, fun, theta, scal, time.perf_counter() - start)
 
-    def _update(self, fun: Functions, U: np.ndarray, theta: Theta, F_prev: np.ndarray, D: np.ndarray) -> _Outcome:
+    def _update(self, fun: Functions, U: np.ndarray, theta: Theta, F_prev: np.ndarray, D: np.ndarray,
+                scale: float) -> _Outcome:
         """One C/GMRES continuation update from the shifted guess (solvers.pmp.cgmres)."""
         o = self.options
         U, F, Phi, Z, Lam, J, res = fun.update(U, theta, F_prev, D, o.gamma, o.zeta_dt, o.fd_step)
         return _Outcome(U, F, Phi, Z, Lam, J, "continuation step", 1, True, D,
-                        {"gmres_iterations": float(o.krylov_dim), "gmres_residual": res})
+                        {"gmres_iterations": float(o.krylov_dim), "gmres_residual": res}, scale)
 
     def _converge(self, fun: Functions, U: np.ndarray, theta: Theta, guess: Guess, continuation: bool) -> _Outcome:
         """Newton to convergence (with the AL loop for objective bounds); C/GMRES's first call too."""

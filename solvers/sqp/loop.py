@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     from solvers.sqp import SQPOptions
 
 
-ELASTIC_MU = 100.0  # the elastic penalty μ relative to max(1, ‖∇f‖∞, ‖λ‖∞, ‖ν‖∞)
+ELASTIC_MU = 100.0  # the elastic penalty μ relative to max(1, ‖∇f‖∞)
 ELASTIC_SLACK = 1e-9  # linearised infeasibility Σ slacks below which the next subproblem is the plain QP
 ACTIVE_GAP = 1e-7  # a bound within this (relative to max(1, |bound|)) of w counts as active in the convexification
 
@@ -205,13 +205,11 @@ class Iteration:
     def _solve_elastic(self) -> QPSolution | None:
         """The Sℓ1QP (solvers/sqp/qp/elastic.py) at w with mirrored blocks; sets self.elastic, None where it fails.
 
-        μ = max(previous μ, ELASTIC_MU · max(1, ‖∇f‖∞, ‖λ‖∞, ‖ν‖∞)), never decreased within a solve.
+        μ = max(previous μ, ELASTIC_MU · max(1, ‖∇f‖∞)), never decreased within a solve.
         """
         data = self.data
         qp_data, _, _ = self._assemble(-self.ev.g, mirror=True, linear=True)
-        self.elastic_mu = max(self.elastic_mu, ELASTIC_MU * max(1.0, float(np.max(np.abs(self.q))),
-                                                                float(np.max(np.abs(self.lam), initial=0.0)),
-                                                                float(np.max(np.abs(self.nu), initial=0.0))))
+        self.elastic_mu = max(self.elastic_mu, ELASTIC_MU * max(1.0, float(np.max(np.abs(self.q)))))
         s = replace(self.qp_now.s, cone_sizes=(), n_linear=len(data.bounded))
         tol = self.o.qp_tol or max(1e-10, min(1e-9, 0.1 * self.o.tol))
         sol, slack = solve_elastic(self.qp_kind, s, qp_data, self.elastic_mu, self.scale[1], tol,
@@ -287,9 +285,15 @@ class Iteration:
         w = np.clip(self.w + alpha * sol.d, model.lbw, model.ubw)
         w[model.iz[0]] = self.data.x0  # d_z0 = 0 up to the QP's rounding: keep z_0 = x̂ exact
         self.w, self.alpha = w, alpha
+        if sol.loose_rows is not None:
+            # An elastic step is a restoration step: its multipliers are the penalty's (|y| = μ on the relaxed
+            # rows, anywhere in [−μ, μ] on the others), not estimates of the problem's, and used in the next
+            # Hessian they wreck it (measured: |λ| 1e7 → 1e16 in four iterations). The iterate moves alone.
+            return
+        nu = sol.nu
         self.lam = self.lam + alpha * (y - self.lam)
         self.lam_b = self.lam_b + alpha * (self._bound_multipliers_of(sol) - self.lam_b)
-        self.nu = np.maximum(self.nu + alpha * (sol.nu - self.nu), 0.0)
+        self.nu = np.maximum(self.nu + alpha * (nu - self.nu), 0.0)
 
     def _finish_rti(self) -> None:
         """RTI: the objectives and the KKT residual at the new iterate, without a Hessian."""

@@ -14,6 +14,7 @@ from solvers.sqp.qp.pattern import (
     hessian_triplets,
 )
 
+RETRY = ("NumericalError", "InsufficientProgress")
 CLARABEL_ACCURACY = {"static_regularization_constant": 1e-11, "iterative_refinement_reltol": 1e-14,
                      "iterative_refinement_abstol": 1e-14, "iterative_refinement_max_iter": 30}
 
@@ -38,7 +39,10 @@ class ClarabelQP:
         if s.n_linear:
             self.cones.append(clarabel.NonnegativeConeT(s.n_linear))
         self.settings = _settings(clarabel, s, tol, max_iter)
+        self.tol, self.max_iter = tol, max_iter
         self._solver = None
+        self._solved_once = False
+        self._robust = None  # the same pattern with Clarabel's default regularisation: the retry on NumericalError
 
     def _constraint_triplets(self) -> tuple[list, list]:
         """Rows of A: dynamics, upper bounds, lower bounds, the cones, the linear rows (sets m and the row offsets)."""
@@ -92,17 +96,37 @@ class ClarabelQP:
             bparts.append(data.lin_h)
         return Pv, data.q, np.concatenate(parts)[self._aidx], np.concatenate(bparts)
 
+    def _run(self, which: str, settings, P, q, A, b):
+        solver = getattr(self, which)
+        if solver is None:
+            Pm = sp.csc_matrix((P, self._P.indices, self._P.indptr), shape=self._P.shape)
+            Am = sp.csc_matrix((A, self._A.indices, self._A.indptr), shape=self._A.shape)
+            solver = self._clarabel.DefaultSolver(Pm, q, Am, b, self.cones, settings)
+            setattr(self, which, solver)
+        else:
+            solver.update(P=P, q=q, A=A, b=b)
+        return solver.solve()
+
     def solve(self, data: QPData) -> QPSolution:
         s, clock = self.s, Timer()
         P, q, A, b = self._values(data)
-        if self._solver is None:
-            Pm = sp.csc_matrix((P, self._P.indices, self._P.indptr), shape=self._P.shape)
-            Am = sp.csc_matrix((A, self._A.indices, self._A.indptr), shape=self._A.shape)
-            self._solver = self._clarabel.DefaultSolver(Pm, q, Am, b, self.cones, self.settings)
-        else:
-            self._solver.update(P=P, q=q, A=A, b=b)
-        r = self._solver.solve()
+        r = self._run("_solver", self.settings, P, q, A, b)
         status = str(r.status)
+        if status != "Solved" and self._solved_once:
+            # Updated in place, the solver keeps the equilibration of the data it was built with; once the
+            # subproblems' scaling has moved away from it (Riccati-transformed blocks after mirrored ones,
+            # N = 80: AlmostSolved on every QP, the SQP stalled at KKT 2e-3) a solver built afresh on this
+            # data solves it (measured: Solved in 16 iterations). It replaces the old one.
+            self._solver = None
+            r = self._run("_solver", self.settings, P, q, A, b)
+            status = str(r.status)
+        self._solved_once = True
+        if status in RETRY and not s.cone_sizes:
+            # The low regularisation that keeps the steps accurate can break the factorisation of an
+            # ill-conditioned KKT system (Riccati-transformed blocks, measured: NumericalError on 53 of
+            # 100 subproblems of one cold LO stage 1): the same QP with Clarabel's default regularisation.
+            r = self._run("_robust", _settings(self._clarabel, s, self.tol, self.max_iter, accurate=False), P, q, A, b)
+            status = str(r.status)
         x, z = np.array(r.x), np.array(r.z)
         lam_b = np.zeros(s.n)
         nb = s.n_eq
@@ -117,7 +141,7 @@ class ClarabelQP:
         return QPSolution(status, ok, x, z[: s.n_eq].copy(), lam_b, np.array(nus), int(r.iterations), clock())
 
 
-def _settings(clarabel, s: QPStructure, tol: float, max_iter: int):
+def _settings(clarabel, s: QPStructure, tol: float, max_iter: int, accurate: bool = True):
     settings = clarabel.DefaultSettings()
     settings.verbose = False
     settings.presolve_enable = False  # a presolved (reduced) problem could not be updated in place
@@ -127,6 +151,6 @@ def _settings(clarabel, s: QPStructure, tol: float, max_iter: int):
     # The subproblems are ill-conditioned (multipliers up to ~1e5): less regularisation and more
     # refinement keep the steps accurate enough for the outer iteration to converge (with a cone,
     # less regularisation stalls the interior point: the defaults stay).
-    for key, value in ({} if s.cone_sizes else CLARABEL_ACCURACY).items():
+    for key, value in ({} if s.cone_sizes or not accurate else CLARABEL_ACCURACY).items():
         setattr(settings, key, value)
     return settings

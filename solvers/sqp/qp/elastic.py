@@ -29,6 +29,7 @@ import scipy.sparse as sp
 
 from solvers.sqp.qp.pattern import QPData, QPSolution, QPStructure, Timer
 
+LOOSE = 1e-9  # a slack above this (relative to max(1, ‖b‖∞)) marks its row as relaxed
 ELASTIC_KINDS = {"clarabel": "clarabel", "piqp": "piqp", "cvxpy-clarabel": "clarabel", "cvxpy-piqp": "piqp",
                  "cvxpy-osqp": "osqp"}
 
@@ -86,8 +87,11 @@ def solve_elastic(kind: str, s: QPStructure, data: QPData, mu: float, s_b: np.nd
         x, y, lam, nu, status, ok, it = _piqp(prob, tol, max_iter)
     else:
         x, y, lam, nu, status, ok, it = _osqp(prob, tol, max_iter)
-    n = s.n
-    sol = QPSolution(f"elastic: {status}", ok, x[:n].copy(), y, lam[:n].copy(), nu, it, clock())
+    n, ns = s.n, prob.ns
+    tiny = LOOSE * max(1.0, float(np.max(np.abs(data.b), initial=0.0)))
+    loose = np.concatenate([np.zeros(s.nx, bool), (x[n : n + ns] + x[n + ns : n + 2 * ns]) > tiny])
+    sol = QPSolution(f"elastic: {status}", ok, x[:n].copy(), y, lam[:n].copy(), nu, it, clock(),
+                     loose_rows=loose, loose_bounds=x[n + 2 * ns :] > tiny)
     return sol, prob.slack(x) if ok else np.inf
 
 

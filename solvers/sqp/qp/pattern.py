@@ -70,6 +70,10 @@ class QPSolution:
     nu: np.ndarray  # objective-bound multipliers, cones first then linear rows
     iterations: int
     time_s: float
+    # Elastic QP only: which equality rows (n_eq,) and objective bounds keep a slack, whose multipliers are the
+    # penalty's (|y| = μ), not estimates of the problem's.
+    loose_rows: np.ndarray | None = None
+    loose_bounds: np.ndarray | None = None
 
 
 def failed_solution(s: QPStructure, status: str, elapsed: float) -> QPSolution:

@@ -1,0 +1,305 @@
+"""SQP off the paper's scenario: cold single solves at three kinds of states against IPOPT (tol 1e-10).
+
+States: every built-in scenario at its initial state; each path type started 2 m off the path
+(to its left) heading away from it (heading error π/2); a circle started at its centre. Each
+is solved as WS (α from the logistic rule at the state), LO stage 1 and LO stage 2 (δ from
+IPOPT's J1*, started from the backend's own stage-1 solution). A solve passes when it
+succeeds and its objective is within the backend record's agreement_tol of IPOPT's, or it is
+lower and a KKT point by bench/kkt.py (≤ 1e-6; for the barrier backends, whose stationarity
+carries the barrier's bias, their agreement_tol). What still fails is marked xfail with the
+reason measured.
+
+Also the regressions of the causes found: the multipliers of the Riccati-modified QP, the
+stall at the solution (the full-space reduced Hessian is indefinite at bang-bang solutions),
+the first step out of the model's range (primal-infeasible QPs), the terminal sets (elastic
+subproblems) and Clarabel's stale equilibration.
+"""
+
+from __future__ import annotations
+
+import copy
+from functools import lru_cache
+
+import numpy as np
+import pytest
+
+from bench.kkt import kkt_report
+from problems.build import build_problem
+from problems.ocp import Guess, Scalarization
+from problems.scenario import builtin_names, load_builtin, parse_scenario
+from solvers import configuration, guarded_solve, make_solver
+from tests.helpers import problem_for
+
+TIGHT = {"tol": 1e-10}
+STAGES = ("ws", "lo1", "lo2")
+PATH_SCENARIO = {"sinusoid": "paper-ws", "line": "line-lo", "circle": "circle-ws", "figure8": "figure8-ws",
+                 "waypoints": "waypoints-ws"}
+
+
+def _offset(name: str):
+    """The built-in scenario ``name`` started 2 m to the left of its path, heading away from it (error π/2)."""
+    sc = load_builtin(name)
+    pb = build_problem(sc)
+    p, th = pb.path_point(sc.initial_s), pb.path_heading(sc.initial_s)
+    x, y = p + 2.0 * np.array([-np.sin(th), np.cos(th)])
+    return sc.with_(initial_state=(float(x), float(y), float(th + np.pi / 2), 0.0, 0.0, 0.0))
+
+
+def robust_scenario(case: str):
+    kind, name = case.split(":")
+    if kind == "builtin":
+        return load_builtin(name)
+    if kind == "offset":
+        return _offset(PATH_SCENARIO[name])
+    sc = load_builtin("circle-ws")
+    cx, cy = sc.path.center
+    return sc.with_(initial_state=(cx, cy, 0.0, 0.0, 0.0, 0.0))
+
+
+CASES = ([f"builtin:{n}" for n in builtin_names()] + [f"offset:{t}" for t in PATH_SCENARIO] + ["centre:circle"])
+
+
+@lru_cache(maxsize=None)
+def robust_reference(case: str) -> tuple:
+    """(problem, z0, P, cold guess, {stage: (scalarisation, IPOPT's result)}) at the case's state."""
+    sc = robust_scenario(case)
+    pb = build_problem(sc)
+    z0, P, cold = pb.start()
+    ipopt = make_solver("ipopt", TIGHT)
+    a = pb.logistic_alpha(pb.initial_xi())
+    ws, lo1 = Scalarization((a, 1 - a)), Scalarization((1.0, 0.0))
+    r_ws = guarded_solve(ipopt, pb.ocp, z0, P, ws, cold)
+    r1 = guarded_solve(ipopt, pb.ocp, z0, P, lo1, cold)
+    lo2 = Scalarization((0.0, 1.0), ((0, sc.lo_delta(float(r1.J[0]))),))
+    r2 = guarded_solve(ipopt, pb.ocp, z0, P, lo2, Guess(r1.Z, r1.U))
+    assert r_ws.success and r1.success and r2.success, case
+    return pb, z0, P, cold, {"ws": (ws, r_ws), "lo1": (lo1, r1), "lo2": (lo2, r2)}
+
+
+@lru_cache(maxsize=None)
+def robust_run(case: str, backend: str) -> dict:
+    """{stage: (result, relative objective gap to IPOPT, KKT residual)}: one solver, the three stages in turn."""
+    pb, z0, P, cold, refs = robust_reference(case)
+    solver = make_solver(backend, TIGHT if backend.startswith("sqp") else {})
+    out, own1 = {}, None
+    for stage in STAGES:
+        scal, ref = refs[stage]
+        guess = cold
+        if stage == "lo2":  # from the backend's own stage-1 solution (IPOPT's where that failed)
+            first = own1 if own1 is not None and own1.success else refs["lo1"][1]
+            guess = Guess(first.Z, first.U)
+        r = guarded_solve(solver, pb.ocp, z0, P, scal, guess)
+        if stage == "lo1":
+            own1 = r
+        rel = (r.objective - ref.objective) / max(1.0, abs(ref.objective))
+        kkt = kkt_report(pb.ocp, z0, P, scal, r.U, r.nu if stage == "lo2" else None).worst if r.success else np.inf
+        out[stage] = (r, rel, kkt)
+    return out
+
+
+def check_cold_solve(case: str, stage: str, backend: str) -> None:
+    config = configuration(backend)
+    pb = robust_reference(case)[0]
+    if not config.backend.capabilities.state_bounds and np.any(np.isfinite(np.concatenate(pb.ocp.state_bounds()))):
+        pytest.skip(f"{backend} takes no state bounds (its record's capabilities)")
+    r, rel, kkt = robust_run(case, backend)[stage]
+    tol = config.agreement_tol
+    kkt_tol = tol if config.backend.approximate else 1e-6
+    assert r.success, r.status
+    assert rel <= tol, (r.status, rel)
+    assert rel >= -tol or kkt <= kkt_tol, (rel, kkt)
+
+
+def _xfail(reason: str):
+    return pytest.mark.xfail(reason=reason, strict=False)
+
+
+_LOCAL = ("another local minimum, {gap} above IPOPT's with KKT residual ≤ 1e-10 (IPOPT started there stays "
+          "there): a different bang-bang pattern of the turn-around")
+SQP_XFAIL = {
+    ("offset:circle", "ws"): _LOCAL.format(gap="2.8e-4"),
+    ("offset:circle", "lo1"): _LOCAL.format(gap="2.8e-4"),
+    ("offset:circle", "lo2"): "started at its own stage-1 local minimum: +4.3e-3",
+    ("offset:figure8", "ws"): _LOCAL.format(gap="3.2e-4"),
+    ("offset:figure8", "lo1"): _LOCAL.format(gap="3.2e-4"),
+    ("offset:figure8", "lo2"): "started at its own stage-1 local minimum: +9.3e-3",
+    ("offset:waypoints", "ws"): _LOCAL.format(gap="1.8e-4"),
+    ("offset:waypoints", "lo1"): _LOCAL.format(gap="1.8e-4"),
+    ("builtin:authors-lo-section5", "lo2"): (
+        "J1 ≤ δ linearised from the stage-1 optimum (∇J1 ≈ 0): ν and λ grow about ×2 per iteration (ν 4e6 "
+        "against IPOPT's 33) until the QP fails (PIQP) or the iteration limit (Clarabel, cone then linear)"),
+}
+
+
+@pytest.mark.parametrize("backend", ["sqp-clarabel", "sqp-piqp"])
+@pytest.mark.parametrize("stage", STAGES)
+@pytest.mark.parametrize("case", CASES)
+def test_cold_solve_matches_ipopt(request, case, stage, backend):
+    reason = SQP_XFAIL.get((case, stage))
+    if reason:
+        request.applymarker(_xfail(reason))
+    check_cold_solve(case, stage, backend)
+
+
+# -- the regressions of the causes ---------------------------------------------------------------------------
+
+def _ws_problem(path: dict, state: list):
+    pb = build_problem(parse_scenario({"path": path, "initial": {"state": state}}))
+    z0, P, cold = pb.start()
+    a = pb.logistic_alpha(pb.initial_xi())
+    return pb, z0, P, cold, Scalarization((a, 1 - a))
+
+
+STALLED = {  # cold solves that ended at max_iter with IPOPT's objective (to 1e-8) before the fixes
+    "circle-centre": ({"type": "circle", "radius": 5.0}, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+    "line-offset": ({"type": "line", "origin": [0.0, 2.0], "heading": 0.0}, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+}
+
+
+@pytest.mark.parametrize("qp", ["clarabel", "piqp"])
+@pytest.mark.parametrize("name", list(STALLED))
+def test_converges_at_ipopts_point_within_two_iterations(name, qp):
+    """At IPOPT's primal solution without multipliers: converged after 2 iterations (it stalled at max_iter).
+
+    Two causes: the Riccati-modified QP's multipliers were shifted by +P_k d_z,k instead of −P_k d_z,k,
+    and at bang-bang solutions the full-space reduced Hessian is indefinite while the problem's is
+    positive definite on the free directions, so the Hessian was mirrored at the solution (linear
+    convergence): the active bounds now get curvature that leaves the QP's solution unchanged.
+    """
+    pb, z0, P, cold, ws = _ws_problem(*STALLED[name])
+    ref = make_solver("ipopt", TIGHT).solve(pb.ocp, z0, P, ws, cold)
+    solver = make_solver(f"sqp-{qp}", TIGHT)
+    r = solver.solve(pb.ocp, z0, P, ws, Guess(ref.Z, ref.U))
+    assert r.status == "converged" and r.iterations <= 2, (r.status, r.iterations)
+    # From the cold start: converged, with a fast tail (the radius-5 circle reaches another local minimum,
+    # 1.1e-2 above IPOPT's, from the cold start: see the cold-solve matrix for the basins).
+    cold_run = solver.solve(pb.ocp, z0, P, ws, cold)
+    assert cold_run.status == "converged", cold_run.status
+    kkt = [k for k, _ in solver.trace[-3:]]
+    assert kkt[-1] <= 1e-10 and kkt[-2] <= 1e-4, kkt
+
+
+def test_riccati_multipliers_are_the_unmodified_qps():
+    """y − P_k d_z,k satisfies the KKT conditions of the QP with the exact (unmodified) Hessian blocks."""
+    from solvers.sqp import loop
+    from solvers.sqp.qp import QPData
+    from tests.test_sqp import _qp_residual
+
+    pb = problem_for("paper-ws")
+    z0, P, cold = pb.start()
+    checked = []
+    original = loop.Iteration._solve_subproblem
+
+    def spy(self):
+        modified = self.n_modified
+        out = original(self)
+        sol, Ps = out
+        # Where the transformation alone made the blocks convex (no shift): the QP with the exact blocks, plus
+        # the curvature on the active bounds (zero gradient where they hold), is what y − P_k d_z,k must solve.
+        if Ps is not None and sol.success and self.n_modified == modified:
+            pen, centre = self.active_pen
+            N, nv = self.ev.H.shape[0], self.ev.H.shape[1]
+            H = self.ev.H + np.einsum("ki,ij->kij", pen[: N * nv].reshape(N, nv), np.eye(nv))
+            HN = self.ev.HN + np.diag(pen[N * nv:])
+            raw = QPData(H=H, HN=HN, q=self.q - pen * centre, A=self.ev.A, B=self.ev.B, b=-self.ev.g.ravel(),
+                         lb=None, ub=None)
+            fixed = copy.copy(sol)
+            fixed.y = self._multipliers_of(sol, Ps).ravel()
+            checked.append(_qp_residual(self.qp_now.s, raw, fixed)[0])
+        return out
+
+    loop.Iteration._solve_subproblem = spy
+    try:
+        make_solver("sqp-piqp", {"max_iter": 30}).solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)
+    finally:
+        loop.Iteration._solve_subproblem = original
+    assert len(checked) >= 2 and max(checked) <= 1e-9, checked
+
+
+# Random cold starts (velocity u ≠ 0) where the first full QP step, accepted by the filter from θ_0 ≈ 0 under
+# IPOPT's θ_max = 1e4, took the yaw rate to 10-14 rad/s: RK4 at dt = 0.1 is unstable there, the next QP's
+# feasible points are ~1e11 and both QP solvers answered primal infeasible (HiGHS: feasible).
+INFEASIBLE_QP = [
+    ({"type": "circle", "radius": 5.0}, [0.923196066410366, -0.41263950733556287, 2.307942804076842,
+                                        0.44820267625025056, 0.0, 0.0]),
+    ({"type": "line", "origin": [0.0, 2.0], "heading": 0.0}, [-2.364472579756053, 0.7989596762193467,
+                                                              -0.7513164705442117, 0.5879409071143584, 0.0, 0.0]),
+    ({"type": "figure8", "size": 3.0}, [2.976847140711767, -1.5407072141620373, -1.5276467576160273,
+                                        -0.39021489141355103, 0.0, 0.0]),
+]
+
+
+@pytest.mark.parametrize("qp", ["clarabel", "piqp"])
+@pytest.mark.parametrize("case", range(len(INFEASIBLE_QP)))
+def test_ws_subproblems_stay_feasible_from_off_path_starts(case, qp):
+    """No WS subproblem (input bounds only) reported infeasible; the iterates stay in the model's range."""
+    from solvers.sqp import loop
+
+    pb, z0, P, cold, ws = _ws_problem(*INFEASIBLE_QP[case])
+    yaw = []
+    original = loop.Iteration._evaluate
+
+    def spy(self):
+        yaw.append(float(np.max(np.abs(self.w[self.data.model.iz][:, 5]))))
+        return original(self)
+
+    solver = make_solver(f"sqp-{qp}")
+    solver.capture = []
+    loop.Iteration._evaluate = spy
+    try:
+        r = solver.solve(pb.ocp, z0, P, ws, cold)
+    finally:
+        loop.Iteration._evaluate = original
+    assert all(sol.success for _, _, sol in solver.capture), [sol.status for _, _, sol in solver.capture]
+    assert r.success, r.status
+    assert max(yaw) < 5.0, max(yaw)  # |r| ≤ 5 rad/s: the model's range (problems/scenario.py)
+    ref = make_solver("ipopt", TIGHT).solve(pb.ocp, z0, P, ws, cold)
+    assert r.objective <= ref.objective * (1 + 1e-2)
+
+
+@pytest.mark.parametrize("qp", ["clarabel", "piqp"])
+@pytest.mark.parametrize("name", ["paper-ws-terminal", "paper-lo-terminal"])
+def test_terminal_set_solves_through_elastic_subproblems(name, qp):
+    """z_N = 0 is out of the cold start's linearised reach (HiGHS: infeasible): elastic QPs, then plain ones."""
+    pb = problem_for(name)
+    z0, P, cold = pb.start()
+    solver = make_solver(f"sqp-{qp}", TIGHT)
+    solver.capture = []
+    scal = Scalarization((0.5, 0.5))
+    r = solver.solve(pb.ocp, z0, P, scal, cold)
+    statuses = [sol.status for _, _, sol in solver.capture]
+    assert any(s.startswith("elastic") for s in statuses[:3]), statuses[:3]
+    assert r.success, r.status
+    ref = make_solver("ipopt", TIGHT).solve(pb.ocp, z0, P, scal, cold)
+    assert abs(r.objective - ref.objective) <= 1e-6 * abs(ref.objective)
+    lbN, ubN = pb.ocp.terminal_bounds
+    fixed = lbN == ubN
+    assert np.max(np.abs(r.Z[-1][fixed] - lbN[fixed])) <= 1e-8  # the terminal set holds
+    assert np.max(np.abs(r.Z - pb.ocp.rollout(z0, r.U))) <= 1e-8
+
+
+def test_elastic_qp_is_the_qp_where_that_is_feasible():
+    """With a large μ the Sℓ1QP's solution is the feasible QP's (exact penalty), its slacks zero."""
+    from solvers.sqp.qp.elastic import solve_elastic
+
+    pb = problem_for("paper-ws")
+    z0, P, cold = pb.start()
+    solver = make_solver("sqp-piqp", {"max_iter": 2})
+    solver.capture = []
+    solver.solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)
+    s, data, sol = solver.capture[-1]
+    el, slack = solve_elastic("piqp", s, data, 1e9, np.zeros(0), 1e-10, 500)
+    assert el.success and slack <= 1e-8
+    assert np.max(np.abs(el.d - sol.d)) <= 1e-6 * max(1.0, np.max(np.abs(sol.d)))
+
+
+def test_clarabel_rebuilds_on_stale_equilibration():
+    """Clarabel updated in place keeps its first data's equilibration: a subproblem it only AlmostSolves is
+    solved again by a solver built on that data (N = 80 cold: AlmostSolved on every QP, KKT stalled at 2e-3)."""
+    pb = problem_for("paper-ws", horizon=80)
+    z0, P, cold = pb.start()
+    solver = make_solver("sqp-clarabel", TIGHT)
+    solver.capture = []
+    r = solver.solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)
+    assert r.status == "converged", r.status
+    assert sum(sol.status == "AlmostSolved" for _, _, sol in solver.capture) <= 3
