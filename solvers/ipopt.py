@@ -59,6 +59,8 @@ class IpoptSolver:
         f = sum(c[i] * J[i] for i in range(len(J)))
         g = [Z[:, k + 1] - ocp.dynamics(Z[:, k], U[:, k]) for k in range(N)]
         g += [J[j] for j in bounded]  # J_j ≤ δ_j, δ_j as the row's upper bound
+        if ocp.terminal_inequality is not None:  # g_N(z_N, p_N) ≤ 0 (problems/ocp.py), rows after the bounds
+            g.append(ocp.terminal_inequality(Z[:, N], P[:, N]))
         w = ca.vertcat(*[ca.vertcat(Z[:, k], U[:, k]) for k in range(N)], Z[:, N])
         opts = {
             "expand": True,
@@ -77,6 +79,7 @@ class IpoptSolver:
             # that solution back onto the bounds leaves a KKT error of ~1e-5 (the plant then
             # receives an input off the solved problem's optimum).
             "ipopt.bound_relax_factor": 0.0,
+            **({"ipopt.max_wall_time": self.options["time_limit"]} if self.options["time_limit"] > 0 else {}),
         }
         if warm:
             opts.update({
@@ -111,18 +114,19 @@ class IpoptSolver:
         Z0 = np.array(guess.Z, dtype=float)
         Z0[0] = x0
         zeros = np.zeros(N * nx)
+        n_g = ocp.n_terminal_inequality
         args = {
             "x0": _pack(Z0, guess.U), "p": np.concatenate([P.ravel(), np.asarray(scal.weights, float)]),
             "lbx": lbw, "ubx": ubw,
-            "lbg": np.concatenate([zeros, np.full(len(bounded), -np.inf)]),
-            "ubg": np.concatenate([zeros, [d for _, d in scal.bounds]]),
+            "lbg": np.concatenate([zeros, np.full(len(bounded), -np.inf), np.full(n_g, -np.inf)]),
+            "ubg": np.concatenate([zeros, [d for _, d in scal.bounds], np.zeros(n_g)]),
         }
         if warm:
             lam_z = np.array(guess.lam_z, dtype=float)
             lam_z[0] = guess.lam_dyn[0]
             nu0 = guess.nu if guess.nu is not None and len(guess.nu) == len(bounded) else np.zeros(len(bounded))
             args["lam_x0"] = _pack(lam_z, guess.lam_u)
-            args["lam_g0"] = np.concatenate([guess.lam_dyn[1:].ravel(), nu0])
+            args["lam_g0"] = np.concatenate([guess.lam_dyn[1:].ravel(), nu0, np.zeros(n_g)])
         start = time.perf_counter()
         try:
             sol = solver(**args)
@@ -139,11 +143,11 @@ class IpoptSolver:
         J = ocp.evaluate(Z, U, P)
         return SolveResult(
             solver=self.name,
-            status=stats["return_status"],
+            status="timeout" if stats["return_status"] == "Maximum_WallTime_Exceeded" else stats["return_status"],
             success=bool(stats["success"]) and bool(np.all(np.isfinite(w))),
             Z=Z, U=U, J=J, objective=float(np.dot(scal.weights, J)),
             iterations=int(stats.get("iter_count", 0)), solve_time_s=elapsed,
-            lam_dyn=lam_dyn, lam_u=lam_u, lam_z=lam_z, nu=lam_g[N * nx :].copy(),
+            lam_dyn=lam_dyn, lam_u=lam_u, lam_z=lam_z, nu=lam_g[N * nx : N * nx + len(bounded)].copy(),
         )
 
 
@@ -171,7 +175,8 @@ register(Backend(
     method="interior point (CasADi nlpsol), multiple shooting, exact Hessian",
     options=IpoptOptions,
     factory=IpoptSolver,
-    capabilities=Capabilities(objective_bounds=True, state_bounds=True, multipliers=True, rti=False),
+    capabilities=Capabilities(objective_bounds=True, state_bounds=True, multipliers=True, rti=False,
+                              terminal_inequality=True),
     agreement_tol=1e-6,
     reference_options={"tol": 1e-10},  # the reference: IPOPT at tight tolerance
 ))

@@ -90,7 +90,7 @@ def test_a_reused_run_directory_holds_only_the_new_run(tmp_path):
     assert np.isfinite(json.loads((tmp_path / "summary.json").read_text())["final_path_error"])
 
 
-@pytest.mark.parametrize("name", ["sqp-piqp", "pmp-newton"])
+@pytest.mark.parametrize("name", ["ipopt", "sqp-piqp", "pmp-newton"])
 def test_a_solve_past_its_time_limit_is_a_timeout(name):
     """The common option time_limit: the solve stops with status timeout, the closed loop goes on."""
     pb = build_problem(load_builtin("paper-ws").with_(horizon=5))

@@ -29,7 +29,8 @@ UNCHECKED = {"sqp-cvxpy-osqp"}  # fails LO stage 1 (see the module docstring)
 BARRIER = {"gamma": 1e-8}
 SCENARIOS = ["paper-ws", "circle-ws"]
 OTHERS = [n for n, b in backends().items()
-          if b.availability() is None and not b.closed_loop_only and n != "ipopt" and n not in UNCHECKED]
+          if b.availability() is None and not b.closed_loop_only and b.compare_steps is None
+          and n != "ipopt" and n not in UNCHECKED]  # control-optimal (seconds per solve, no ν) is left out
 
 
 def rtol(backend: str) -> float:
