@@ -23,7 +23,6 @@ runs of the two presets (WS for every β, LO at the default ε) into
 
 from __future__ import annotations
 
-import csv
 import sys
 import time
 from dataclasses import replace

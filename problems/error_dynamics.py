@@ -50,7 +50,6 @@ from problems.ocp import OCP, Objective
 from problems.paths import Path
 from problems.presets import ERROR_STATE_NAMES, INPUT_NAMES
 from problems.scenario import Scenario
-from problems.vehicle import Vehicle
 
 NX = 8  # (x̃, ỹ, ψ̃, ũ, ṽ, r̃, s, ṡ)
 NE = 6  # the error coordinates proper

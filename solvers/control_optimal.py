@@ -284,16 +284,16 @@ STATS = {
                           "ν: about 1e-3 relative of the exact one)"),
 }
 
-CAPABILITIES = {"objective_bounds": True, "state_bounds": True, "multipliers": False, "rti": False}
-if "terminal_inequality" in Capabilities.__dataclass_fields__:  # g_N ≤ 0: a terminal NonlinearConstraint
-    CAPABILITIES["terminal_inequality"] = True
+# g_N ≤ 0 is a terminal NonlinearConstraint.
+CAPABILITIES = Capabilities(objective_bounds=True, state_bounds=True, multipliers=False, rti=False,
+                            terminal_inequality=True)
 
 register(Backend(
     name="control-optimal",
     method="python-control optimal.solve_ocp: single shooting, scipy SLSQP, finite-difference derivatives",
     options=ControlOptimalOptions,
     factory=ControlOptimalSolver,
-    capabilities=Capabilities(**CAPABILITIES),
+    capabilities=CAPABILITIES,
     agreement_tol=1e-3,  # SLSQP on finite differences: gaps 1e-9 to 1e-6, outliers to 9e-4 (module docstring)
     requires=("control",),
     stats=STATS,

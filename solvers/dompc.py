@@ -43,26 +43,17 @@ import casadi as ca
 import numpy as np
 
 from problems.ocp import OCP, Guess, Scalarization
-from problems.validate import choice, flag, integer, tolerance
 from solvers.compiled import per_ocp
-from solvers.options import Options, option
 from solvers.registry import Backend, Capabilities, Stat, register
+from solvers.ipopt import IpoptOptions
 from solvers.result import SolveResult
 
 TIMEOUT_STATUSES = ("Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded")
 
 
 @dataclass(frozen=True)
-class DoMpcOptions(Options):
-    tol: float = option(1e-8, tolerance, "IPOPT's overall (scaled) KKT tolerance (as the ipopt backend)")
-    max_iter: int = option(200, lambda k, v: integer(k, v, 0, 100_000), "IPOPT's iteration limit")
-    acceptable_tol: float = option(1e-6, tolerance, "IPOPT's acceptable tolerance")
-    acceptable_iter: int = option(15, lambda k, v: integer(k, v, 0, 100_000), "acceptable iterates before stopping")
-    mu_strategy: str = option("monotone", lambda k, v: choice(k, v, ("monotone", "adaptive")), "barrier update")
-    linear_solver: str = option("mumps", lambda k, v: choice(k, v, ("mumps",)), "the one CasADi's wheels ship")
-    nlp_scaling_method: str = option("gradient-based", lambda k, v: choice(k, v, ("gradient-based", "none")),
-                                     "IPOPT's problem scaling")
-    warm_start: bool = option(True, flag, "the guess's multipliers and a small initial barrier (as the ipopt backend)")
+class DoMpcOptions(IpoptOptions):
+    """The ipopt backend's options, given to the IPOPT inside do-mpc (the same solve, through the toolbox)."""
 
 
 @contextlib.contextmanager
@@ -326,16 +317,16 @@ STATS = {
     "build_s": Stat("s", "time building the do-mpc model, MPC and its nlpsol (first solve of a problem only)"),
 }
 
-CAPABILITIES = {"objective_bounds": True, "state_bounds": True, "multipliers": True, "rti": False}
-if "terminal_inequality" in Capabilities.__dataclass_fields__:  # g_N ≤ 0: imposed (its multipliers not reported)
-    CAPABILITIES["terminal_inequality"] = True
+# g_N ≤ 0 is imposed (its multipliers are not reported).
+CAPABILITIES = Capabilities(objective_bounds=True, state_bounds=True, multipliers=True, rti=False,
+                            terminal_inequality=True)
 
 register(Backend(
     name="do-mpc",
     method="do-mpc MPC (discrete model, tvp per stage) on IPOPT (CasADi nlpsol), multiple shooting, exact Hessian",
     options=DoMpcOptions,
     factory=DoMpcSolver,
-    capabilities=Capabilities(**CAPABILITIES),
+    capabilities=CAPABILITIES,
     agreement_tol=1e-6,
     requires=("do_mpc",),
     stats=STATS,

@@ -21,8 +21,9 @@ affects the cost).
 
 Methods (``PMPSolver(name, options, method=...)``; backends pmp-newton, pmp-cgmres):
 
-* ``newton``: Newton on the N·nu equations H_ω(U) = 0, exact Jacobian by AD, a
-  diagonal shift when the Jacobian is not positive definite, the fraction-to-boundary
+* ``newton``: Newton on the N·nu equations H_ω(U) = 0, exact Jacobian by AD, equilibrated
+  by its diagonal, with a shift σ·|diag| (σ ≥ 0 the smallest that makes it positive definite)
+  when it is not, the fraction-to-boundary
   rule (U stays strictly inside the bounds) and an Armijo backtracking line search on Φ.
   From a cold start (a guess without costates) the barrier weight is decreased
   geometrically, ``gamma_init``, ``gamma_init``·``gamma_factor``, … down to γ; a warm
@@ -51,8 +52,11 @@ Methods (``PMPSolver(name, options, method=...)``; backends pmp-newton, pmp-cgmr
   cached on disk by the function's hash, solvers.compiled), see solvers.pmp.cgmres. The solver keeps F_{t−1} and the preconditioner between calls, per OCP.
   On the first call (nothing kept, or a guess without costates: the controller's cold
   start or a reset) it runs Newton to convergence. An update is one step by design:
-  ``success`` means a finite iterate strictly inside the bounds; the residual it leaves is
-  reported in stats["stationarity"].
+  ``success`` means a finite iterate strictly inside the bounds whose residual ‖H_ω‖∞ (in
+  stats["stationarity"]) is at most CONTINUATION_STATIONARITY = 1e-2 times max(1, ‖∇f‖∞) at
+  the start of the Newton solve that began the continuation (Newton's own tolerance scale);
+  beyond it the update is reported as ``success = False``, status "continuation drift: …", and
+  the next call starts over with Newton (solvers/pmp/solver.py states the measurements).
 
 Objective bounds J_j ≤ δ_j (LO stage 2, (18b)) are handled by an augmented-Lagrangian
 outer loop: minimise Φ + Σ_j (max(0, ν_j + ρ(J_j − δ_j))² − ν_j²)/(2ρ) by Newton, then

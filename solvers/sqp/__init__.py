@@ -6,15 +6,23 @@ subproblem of solvers/sqp/qp with
 
 * the exact Hessian of L = Σ c_i J_i + Σ ν_j (J_j − δ_j) + λᵀ g, made convex without changing the
   QP on its feasible set when the reduced Hessian is positive definite (the Riccati-based,
-  sparsity-preserving convexification of convexify.riccati_convexify), and with its stage blocks
-  mirrored (|eigenvalue|) or clipped where it is not (far from a solution);
+  sparsity-preserving convexification of convexify.riccati_convexify), with curvature on the bounds
+  active at w that leaves the QP's solution unchanged while they stay active (at bang-bang
+  solutions the full-space reduced Hessian is indefinite although the problem's, on the free
+  directions, is not); where it is still not convex, IPOPT's inertia correction H + δI (smallest δ)
+  and then the recursion's projection of M_uu,k; stage blocks mirrored (|eigenvalue|) or clipped
+  only to retry a QP that failed numerically;
   or the Gauss-Newton matrix Σ (c_i + ν_i) 2 J_rᵀ W J_r ("gauss-newton", the RTI default);
 * J_j ≤ δ_j either as the second-order cone ‖W^{1/2}(r + J_r d)‖² ≤ δ (the Gauss-Newton model of
   J_j; with Clarabel) or linearised, J_j + ∇J_jᵀ d ≤ δ (PIQP, OSQP; and with the exact Hessian
   after the cone phase, once the KKT residual is below cone_switch, for fast local convergence).
 
 Globalisation: the filter line search of Wächter and Biegler (2006) with one second-order
-correction (option: a non-monotone ℓ1-merit line search). Termination on the KKT residual,
+correction (option: a non-monotone ℓ1-merit line search). A subproblem without a feasible point
+(a terminal set out of the linearised reach, a linearised J_j ≤ δ_j the model cannot meet, or one
+the QP solver could not solve) is replaced by its elastic form (Sℓ1QP, solvers/sqp/qp/elastic.py:
+ℓ1-penalised slacks on the dynamics rows and the objective bounds) until its slacks vanish; an
+elastic step moves the iterate only (its multipliers are the penalty's). Termination on the KKT residual,
 scaled like IPOPT's (tol, default 1e-8). Mode "rti": one Gauss-Newton QP from the guess (the
 shifted previous solution), full step.
 

@@ -1,7 +1,7 @@
 """Globalisation of the SQP: the filter line search, or a non-monotone ℓ1-merit line search.
 
-The filter line search of Wächter and Biegler (2006), without restoration phase, with one
-second-order correction when the full step is rejected; φ = s_f f is IPOPT's scaled
+The filter line search of Wächter and Biegler (2006), with one second-order correction when the
+full step is rejected (infeasible subproblems go to the elastic QP instead of a restoration phase); φ = s_f f is IPOPT's scaled
 objective, θ = ‖g‖₁ + Σ s_b max(0, J_j − δ_j) the constraint violation. The option
 "l1-merit" backtracks on f + μ θ against the worst of the last MEMORY accepted iterates.
 """

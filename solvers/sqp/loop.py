@@ -4,7 +4,9 @@ Each iteration evaluates the model at w (one call), tests termination on the sca
 residual (kkt.py), assembles the QP (convexify.py) and solves it, finds the step length
 (globalization.py; full step in RTI) and moves w and the multipliers. With a cone for
 J_j ≤ δ_j and the exact Hessian, the linearised bound takes over once the KKT residual
-is below ``cone_switch`` after a full step, or when the cone QP fails numerically.
+is below ``cone_switch`` after a full step, or when the cone QP fails numerically. A subproblem
+that fails (no feasible point, or the solver's numerical failure) is solved in its elastic form
+(solvers/sqp/qp/elastic.py) until the elastic slacks vanish; elastic steps leave the multipliers.
 """
 
 from __future__ import annotations
