@@ -239,6 +239,17 @@ def cmd_backends(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    from reports.study import is_study, write_study_report
+
+    if len(args.results) == 1 and is_study(args.results[0]):  # a study's store (mompc study, or compare's DIR/study)
+        out = _output_dir(args.out, "index.html")
+        try:
+            summary = write_study_report(args.results[0], out)
+        except ValueError as exc:
+            raise ScenarioError("RESULTS", str(exc)) from None
+        print(f"report: {out / 'index.html'} and {out / 'README.md'}", file=sys.stderr)
+        print(dumps(summary, indent=2))
+        return 0
     return _report(args.results, args.out)
 
 
