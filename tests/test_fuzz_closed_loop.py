@@ -2,8 +2,7 @@
 
 Nothing may raise, every step has a status, the applied inputs stay within their bounds
 and the run's files are written. The counts per backend and status are printed (-s).
-MOMPC_FUZZ_CASES sets the number of cases (default 100; the benchmark-marked run in
-bench/test_fuzz.py draws 1000).
+MOMPC_FUZZ_CASES sets the number of cases (default 100; `MOMPC_FUZZ_CASES=1000` for a long run).
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ from bench.cli import main
 from bench.controller import CONTROLLER_STATS
 from problems.errors import ScenarioError
 from solvers import Backend, Capabilities, backends, configuration, configurations, make_solver, reference, register
-from solvers.ipopt import IpoptOptions, IpoptSolver
+from solvers.nlpsol.ipopt import IpoptOptions, IpoptSolver
 from tests.helpers import problem_for
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"

@@ -1,0 +1,73 @@
+"""Result files are untrusted input: hypothesis-generated ones never give a traceback or a file outside --out.
+
+MOMPC_FUZZ_RESULTS sets the number of cases (default 100, to keep the suite within its time on 2 cores).
+Each case writes a small result tree (a closed-loop run directory, a scaling table, a
+summary), with fields replaced by wrong types, cut short, named to escape, NaN or huge,
+and runs `mompc report` on it: the exit code is 0 or 2, an error is one line naming
+the file, and nothing appears outside the output directory.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from bench.cli import main
+from tests.report_fixtures import write_results
+
+CASES = int(os.environ.get("MOMPC_FUZZ_RESULTS", "100"))
+NASTY = st.one_of(st.none(), st.booleans(), st.integers(-10**18, 10**18), st.floats(allow_nan=True),
+                  st.text(max_size=12), st.just("x/../../../../../../tmp/mompc_escape"), st.just("nan"),
+                  st.lists(st.integers(), max_size=3), st.dictionaries(st.text(max_size=3), st.integers(), max_size=2))
+FILES = ("run.json", "summary.json", "trajectory.csv", "path.csv", "scaling.csv", "solves.csv", "bench.json")
+
+
+@st.composite
+def damage(draw):
+    """(file, how, key or cut, value): what to do to one file of the synthetic results."""
+    file = draw(st.sampled_from(FILES))
+    how = draw(st.sampled_from(["replace_key", "truncate", "whole", "cell"]))
+    return file, how, draw(st.text(min_size=1, max_size=15)), draw(NASTY), draw(st.integers(0, 400))
+
+
+def _apply(root, file, how, key, value, cut):
+    path = next(p for p in sorted(root.rglob(file)))
+    text = path.read_text()
+    if how == "truncate":
+        path.write_text(text[: cut % max(1, len(text))])
+    elif how == "whole":
+        path.write_text(json.dumps(value) if file.endswith(".json") else str(value))
+    elif file.endswith(".json"):
+        data = json.loads(text)
+        if isinstance(data, dict):
+            target = key if how == "replace_key" else next(iter(data), key)
+            data[target if how == "cell" else next(iter(sorted(data)), key)] = value
+        path.write_text(json.dumps(data))
+    else:
+        lines = text.splitlines()
+        if len(lines) > 1:
+            cells = lines[1].split(",")
+            cells[cut % len(cells)] = str(value).replace(",", ";").replace("\n", " ")
+            lines[1] = ",".join(cells)
+        path.write_text("\n".join(lines) + "\n")
+
+
+@settings(max_examples=CASES, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+@given(hits=st.lists(damage(), min_size=1, max_size=3))
+def test_malformed_result_files(tmp_path_factory, capsys, hits):
+    base = tmp_path_factory.mktemp("case")
+    root = write_results(base / "results")
+    for hit in hits:
+        _apply(root, *hit)
+    out = base / "out"
+    before = set(p for p in base.parent.iterdir())
+    rc = main(["report", str(root), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc in (0, 2), err
+    if rc == 2:
+        assert err.startswith("error: ") and len(err.strip().splitlines()) == 1, err
+    assert set(p for p in base.parent.iterdir()) == before  # nothing beside the case's own folder
+    assert not os.path.exists("/tmp/mompc_escape.png") and not os.path.exists("/tmp/mompc_escape")
