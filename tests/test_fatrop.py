@@ -159,7 +159,7 @@ def test_running_sums_are_the_objective(reference):
     """(6): c_N + ℓ_N is J_j, term by term as problems/ocp.py sums it."""
     pb, z0, P, cold, ws, r_ws, r1, lo, r2 = reference("paper-lo")
     nlp = multiple_shooting(pb.ocp, (0, 1), running_sums=True)
-    sums = np.asarray(nlp.running(r2.Z.T, r2.U.T, P.T))
+    sums = nlp.running(r2.Z.T, r2.U.T, P.T)[0]
     J = pb.ocp.evaluate(r2.Z, r2.U, P)
     assert sums.shape == (2, pb.ocp.N + 1) and np.all(sums[:, 0] == 0)
     assert np.all(np.diff(sums, axis=1) >= 0) and np.all(sums[:, -1] <= J) and np.all(sums[:, -1] > 0.5 * J)

@@ -113,6 +113,10 @@ def test_epsilon_zero_is_reported_for_every_backend(name):
 @pytest.mark.parametrize("name", SCENARIOS)
 def test_backend_theorem1(backend, name):
     c1 = case(backend, name, 1)
+    if any(str(s).startswith("unavailable: process conflict") for s in c1["lo_status"]):
+        # acados refuses to load beside another libhpipm already in this process (its record's
+        # process_conflicts); tests/test_acados.py checks its Theorem-1 quantities in a process of its own.
+        pytest.skip(f"{backend}: {c1['lo_status'][0]}")
     if c1["lo_success"] and c1["nu_solver"] is None:
         pytest.skip(f"{backend} reports no ν")
     tol = rtol(backend)

@@ -39,6 +39,7 @@ import casadi as ca
 import numpy as np
 
 from problems.ocp import OCP, Guess, Scalarization
+from solvers.compiled import Compiled
 
 MAX_GRADIENT = 100.0  # IPOPT's nlp_scaling_max_gradient
 
@@ -98,9 +99,9 @@ class NLP:
     ubw: np.ndarray
     n_bounds: int  # rows (4) after the gaps
     n_terminal: int  # rows (5') after those
-    running: ca.Function | None  # (Z, U, P) -> C: the running sums (6) of a guess
+    running: Compiled | None  # (Z, U, P) -> C: the running sums (6) of a guess
     weights: slice  # where c sits in p
-    objective_gradient: ca.Function | None = None  # (w, p) -> ∇f, for the objective scaling
+    objective_gradient: Compiled | None = None  # (w, p) -> ∇f, for the objective scaling
 
     def structure(self) -> dict:
         """Stage sizes for FATROP and HPIPM: N, nx, nu and ng (non-gap rows) per stage 0 … N."""
@@ -126,7 +127,7 @@ class NLP:
         C0 = None
         if self.running is not None:
             sigma = self.scaling(scal)
-            C0 = sigma * np.asarray(self.running(Z0.T, guess.U.T, P.T)).T
+            C0 = sigma * self.running(Z0.T, guess.U.T, P.T)[0].T
             p.append(sigma)
             deltas = sigma * np.asarray(deltas)
         rows = self.n_bounds + self.n_terminal
@@ -158,7 +159,7 @@ class NLP:
 
     def scale_objective(self, args: dict) -> float:
         """Scale f in ``args`` by s_f = min(1, 100/‖∇f(w⁰)‖∞) (the weights and any initial multipliers)."""
-        gradient = np.max(np.abs(np.asarray(self.objective_gradient(args["x0"], args["p"]))), initial=0.0)
+        gradient = np.max(np.abs(self.objective_gradient(args["x0"], args["p"])[0]), initial=0.0)
         s_f = min(1.0, MAX_GRADIENT / gradient) if np.isfinite(gradient) and gradient > 0 else 1.0
         args["p"] = args["p"].copy()
         args["p"][self.weights] *= s_f
@@ -198,7 +199,7 @@ def multiple_shooting(ocp: OCP, bounded: tuple[int, ...], running_sums: bool = F
     if not objective_scaling:
         return nlp
     x, p, f = (nlp.problem[k] for k in ("x", "p", "f"))
-    return replace(nlp, objective_gradient=ca.Function("objective_gradient", [x, p], [ca.gradient(f, x)]))
+    return replace(nlp, objective_gradient=Compiled("objective_gradient", [x, p], [ca.gradient(f, x)]))
 
 
 def _multiple_shooting(ocp: OCP, bounded: tuple[int, ...], running_sums: bool) -> NLP:
@@ -239,7 +240,7 @@ def _with_running_sums(ocp: OCP, bounded: tuple[int, ...], Z: ca.SX, U: ca.SX, P
     w = ca.vertcat(*[ca.vertcat(states[:, k], U[:, k]) for k in range(N)], states[:, N])
     layout = Layout(N, ocp.nx, ocp.nu, len(bounded))
     lbw, ubw = _bounds(ocp, layout)
-    running = ca.Function("running_sums", [Z, U, P], [ca.vertcat(*[_cumulative(stages) for stages, _ in terms])])
+    running = Compiled("running_sums", [Z, U, P], [ca.vertcat(*[_cumulative(stages) for stages, _ in terms])])
     problem = {"x": w, "p": ca.vertcat(p, sigma), "f": f, "g": ca.vertcat(*g)}
     return NLP(problem, layout, lbw, ubw, len(bounded), ocp.n_terminal_inequality, running, _weights(ocp))
 
@@ -291,12 +292,12 @@ class OptimalityError:
     def __init__(self, nlp: NLP) -> None:
         w, p, f, g = (nlp.problem[k] for k in ("x", "p", "f", "g"))
         lam_g = ca.SX.sym("lam_g", g.numel())
-        self.gradient = ca.Function("lagrangian_gradient", [w, p, lam_g], [ca.gradient(f + ca.dot(lam_g, g), w)])
+        self.gradient = Compiled("lagrangian_gradient", [w, p, lam_g], [ca.gradient(f + ca.dot(lam_g, g), w)])
 
     def __call__(self, sol: dict, args: dict) -> float:
         w, g = np.asarray(sol["x"]).ravel(), np.asarray(sol["g"]).ravel()
         lam_x, lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
-        dual = np.asarray(self.gradient(w, args["p"], lam_g)).ravel() + lam_x
+        dual = self.gradient.flat(w, args["p"], lam_g)[0] + lam_x
         s_d = max(100.0, (np.abs(lam_g).sum() + np.abs(lam_x).sum()) / max(1, len(w) + len(g))) / 100.0
         violation, compl = 0.0, 0.0
         for v, lam, lb, ub in ((w, lam_x, args["lbx"], args["ubx"]), (g, lam_g, args["lbg"], args["ubg"])):

@@ -52,6 +52,14 @@ class CvxpyQP:
         assert self.problem.is_dpp()
         self.solver = solver
         self.kwargs = _cvxpy_settings(solver, tol, max_iter, bool(s.cone_sizes))
+        # cvxpy (≥ 1.6) keeps the Clarabel solver between solves and updates it in place, with the
+        # equilibration of its first data: a subproblem it then fails (solver_error, measured on LO stage 2
+        # of paper-ws in the Theorem 1 cases; solved by a fresh solver) is retried with a solver built
+        # afresh (warm_start False), then with Clarabel's default regularisation, as the native adapter does.
+        # (PIQP's and OSQP's cached solvers likewise: retried afresh.)
+        self.retries = [{**self.kwargs, "warm_start": False}]
+        if solver == "CLARABEL":
+            self.retries.append({**_cvxpy_settings(solver, tol, max_iter, True), "warm_start": False})
 
     def _objective_bounds(self, d, blocks: list) -> list:
         """The cones ‖r + J_r d‖ ≤ t and the linear rows gᵀ d ≤ h, with their parameters."""
@@ -98,12 +106,20 @@ class CvxpyQP:
         s, clock = self.s, Timer()
         self._set_parameters(data)
         cp = self._cp
-        try:
-            with warnings.catch_warnings():  # "solution may be inaccurate" is in the status returned below
-                warnings.simplefilter("ignore", UserWarning)
-                self.problem.solve(solver=self.solver, **self.kwargs)
-        except cp.error.SolverError as exc:
-            return failed_solution(s, f"solver_error: {exc}".splitlines()[0], clock())
+        error = None
+        for kwargs in [self.kwargs, *self.retries]:
+            try:
+                with warnings.catch_warnings():  # "solution may be inaccurate" is in the status returned below
+                    warnings.simplefilter("ignore", UserWarning)
+                    self.problem.solve(solver=self.solver, **kwargs)
+            except cp.error.SolverError as exc:
+                error = f"solver_error: {exc}".splitlines()[0]
+                continue
+            error = None
+            if self.problem.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and self.d.value is not None:
+                break
+        if error is not None:
+            return failed_solution(s, error, clock())
         status = self.problem.status
         if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or self.d.value is None:
             return failed_solution(s, status, clock())
