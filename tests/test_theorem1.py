@@ -115,7 +115,7 @@ def test_backend_theorem1(backend, name):
     c1 = case(backend, name, 1)
     if any(str(s).startswith("unavailable: process conflict") for s in c1["lo_status"]):
         # acados refuses to load beside another libhpipm already in this process (its record's
-        # process_conflicts); tests/test_acados.py checks its Theorem-1 quantities in a process of its own.
+        # process_conflicts); tests/test_acados.py checks its ν against IPOPT's in processes of its own.
         pytest.skip(f"{backend}: {c1['lo_status'][0]}")
     if c1["lo_success"] and c1["nu_solver"] is None:
         pytest.skip(f"{backend} reports no ν")
