@@ -11,12 +11,12 @@ import csv
 import io
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 import numpy as np
+
+from reports.outpaths import write_text  # noqa: F401 - the one atomic writer, re-exported
 
 
 def jsonable(value: Any) -> Any:
@@ -37,19 +37,6 @@ def jsonable(value: Any) -> Any:
 
 def dumps(value: Any, **kw: Any) -> str:
     return json.dumps(jsonable(value), allow_nan=False, **kw)
-
-
-def write_text(path: str | Path, text: str) -> None:
-    """``text`` into ``path`` atomically (a temporary file in the same directory, then a rename)."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def write_json(path: str | Path, value: Any) -> None:

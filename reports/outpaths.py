@@ -47,3 +47,20 @@ class OutDir:
                 s, n = f"{base}-{n}", n + 1
             self._slugs[name] = s
         return self._slugs[name]
+
+
+def write_text(path: str | Path, text: str) -> None:
+    """``text`` into ``path`` atomically: a temporary file in the same directory, then a rename,
+    so a killed run leaves the old file or the new one, never half of one (the one writer of the project)."""
+    import os
+    import tempfile
+
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

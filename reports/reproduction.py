@@ -22,7 +22,7 @@ from typing import Any, Mapping
 import pandas as pd
 
 from reports.figures import load_run, plot_inputs, plot_paths, plot_solve_times, plot_surge, plot_value_functions
-from reports.outpaths import OutDir
+from reports.outpaths import OutDir, write_text
 from reports.pareto import plot_pareto
 from reports.read import CLAIMS, EXPERIMENTS, RUN, SUMMARY, TRAJECTORY, read_json, read_table
 from reports.render import markdown_table, plain
@@ -338,5 +338,5 @@ def write_reproduction_report(out: str | Path) -> Path:
         *[f"![{title}]({path})\n" for title, path in figures],
     ]
     report = od.path("REPRODUCTION.md")
-    report.write_text("\n".join(text), encoding="utf-8")
+    write_text(report, "\n".join(text))
     return report

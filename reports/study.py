@@ -43,6 +43,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+from reports.outpaths import write_text  # noqa: E402
 
 SHIFT_MS = 1.0
 SOLVED_FRACTION = 0.99
@@ -462,15 +463,15 @@ def write_study_report(folder: str | Path, out: str | Path | None = None,
     if same is not None:
         tables["same_answer"] = same
     for name, df in tables.items():
-        _atomic(out / "tables" / f"{name}.csv", df.to_csv(index=False))
+        write_text(out / "tables" / f"{name}.csv", df.to_csv(index=False))
     summary = {"verdict": lines, "study": study.name, "runs": int(len(runs)),
                "planned_runs": len(study.manifest["run_keys"]),
                "statuses": {s: {k: int(v) for k, v in g["status"].value_counts().items()}
                             for s, g in runs.groupby("solver", sort=False)},
                "recommendations": _records(recs[recs["family"] == "all"]) if len(recs) else [],
                "same_answer": _records(same) if same is not None else None}
-    _atomic(out / "index.html", _html(study, lines, success, timing, recs, same, out, figures, links or {}))
-    _atomic(out / "README.md", _markdown(study, lines, success, timing, recs, same, figures, links or {}))
+    write_text(out / "index.html", _html(study, lines, success, timing, recs, same, out, figures, links or {}))
+    write_text(out / "README.md", _markdown(study, lines, success, timing, recs, same, figures, links or {}))
     return summary
 
 
@@ -480,20 +481,6 @@ def _records(df: pd.DataFrame) -> list[dict]:
         out.append({k: (None if isinstance(v, float) and not math.isfinite(v) else
                         v.item() if hasattr(v, "item") else v) for k, v in rec.items()})
     return out
-
-
-def _atomic(path: Path, text: str) -> None:
-    import os
-    import tempfile
-
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _definitions() -> list[str]:

@@ -26,7 +26,7 @@ from reports.comparison.tables import (
     theorem1_table,
 )
 from reports.figures import plot_inputs, plot_paths, plot_scaling, plot_solve_times, plot_surge, plot_value_functions
-from reports.outpaths import OutDir
+from reports.outpaths import OutDir, write_text
 from reports.pareto import plot_pareto
 from reports.render import formatted, html_table, markdown_table
 from reports.runs import Run
@@ -249,6 +249,6 @@ def write_report(res: Results, out: str | Path, title: str = "mompc-bench: solve
     _theorem1(doc, res.theorem1)
     _pareto(doc, res.pareto)
     _machine(doc, res.environment)
-    doc.out.path("index.html").write_text(doc.html(title), encoding="utf-8")
-    doc.out.path("README.md").write_text(doc.markdown(), encoding="utf-8")
+    write_text(doc.out.path("index.html"), doc.html(title))
+    write_text(doc.out.path("README.md"), doc.markdown())
     return {"headline": headline.to_dict("records")}
