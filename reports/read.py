@@ -279,7 +279,8 @@ def _cell(kind: str, cell: str) -> Any:
         return _number(cell)
     if kind == "int":
         v = _number(cell)
-        if not (math.isfinite(v) and v == int(v)):
+        # counts and iterations: whole numbers that float64 (and so pandas' Int64) holds exactly
+        if not (math.isfinite(v) and v == int(v) and abs(v) <= _INT_MAX):
             raise ValueError(cell)
         return int(v)
     if kind == "bool":
@@ -290,7 +291,8 @@ def _cell(kind: str, cell: str) -> Any:
     return cell
 
 
-_WHAT = {"float": "not a number", "int": "not an integer", "bool": "not a boolean (True or False)"}
+_INT_MAX = 2**53
+_WHAT = {"float": "not a number", "int": "not an integer (or beyond ±2**53)", "bool": "not a boolean (True or False)"}
 _DTYPE = {"float": "float64", "int": "Int64", "bool": "boolean"}
 
 

@@ -1,11 +1,12 @@
 """IPOPT through CasADi's nlpsol: multiple shooting, exact Hessian, warm start.
 
-The NLP is solvers/nlpsol/build.py's (1)-(5), w = (z_0, u_0, z_1, u_1, …, z_N) stage by stage,
+The NLP is solvers/nlpsol/build.py's (1)-(5'), w = (z_0, u_0, z_1, u_1, …, z_N) stage by stage,
 so the KKT matrix IPOPT factorises is banded; z_0 = x̂ is a fixed variable (IPOPT removes
 it, so the returned z_0 is exact, and its bound multiplier is the multiplier of the
-initial condition). The stage parameters, the objective weights c and the bounds δ
-are NLP parameters: one nlpsol per OCP, per set of bounded objectives and per
-cold/warm start, built once and reused across closed-loop steps.
+initial condition). J_j ≤ δ_j are rows over every stage, the terminal inequality rows after
+them. The stage parameters, the objective weights c and the bounds δ are NLP parameters:
+one nlpsol per OCP, per set of bounded objectives and per cold/warm start, built once and
+reused across closed-loop steps. ``time_limit`` is IPOPT's max_wall_time (status ``timeout``).
 """
 
 from __future__ import annotations

@@ -67,7 +67,8 @@ class SqpMethodOptions(Options):
     acceptable_tol: float = option(1e-6, tolerance, "optimality error (stat kkt) at which a stop on a tiny "
                                    "QP step or at max_iter counts as a success")
     qp_tol: float = option(1e-8, tolerance, "the QP solver's own tolerance")
-    qp_max_iter: int = option(1000, lambda k, v: integer(k, v, 1, 1_000_000), "the QP solver's iteration limit")
+    # 200, not qrqp's 1000: at N = 80 one closed-loop step then takes up to 20 s instead of 60 s (no more failures).
+    qp_max_iter: int = option(200, lambda k, v: integer(k, v, 1, 1_000_000), "the QP solver's iteration limit")
     max_iter_ls: int = option(3, lambda k, v: integer(k, v, 0, 1000), "backtracking steps per line search")
     warm_start: bool = option(True, flag, "start from the previous solution's multipliers")
     jit: bool = option(False, flag, "the NLP's functions and derivatives as compiled C (cached on disk)")

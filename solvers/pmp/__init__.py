@@ -138,7 +138,8 @@ register(Backend(
     name="pmp-cgmres", method="C/GMRES (Ohtsuka) on the same equations: one continuation update per step",
     options=PMPOptions, factory=lambda name, options: PMPSolver(name, options, "cgmres"),
     capabilities=_PMP_CAPABILITIES, agreement_tol=1e-3,
-    approximate=_BARRIER + "; one continuation update per step, not converged",
+    approximate=_BARRIER + "; one continuation update per step, not converged (a step whose ‖H_ω‖∞ exceeds 1e-2 "
+                           "of the gradient scale is reported as a failure, 'continuation drift')",
     stats={**STATS, "gmres_iterations": Stat("-", "Krylov dimension used (fixed)"),
            "gmres_residual": Stat("-", "‖b − F_U ΔU‖ GMRES reached")},
 ))
