@@ -15,7 +15,9 @@ from bench.controller import MOMPCController
 from bench.metrics import metrics_from_table, path_error_column
 from bench.serialize import dumps, write_csv, write_json
 from problems.plant import Plant
-from problems.problem import MOMPCProblem
+from problems.problem import MOMPCProblem, state_size
+from problems.scenario import Scenario
+from reports.read import RUN_FILES
 from solvers import Solver
 
 TRAJECTORY_COLUMNS = (
@@ -65,6 +67,7 @@ class ClosedLoopLog:
             "path": {"type": sc.path.kind, **sc.path.params},
             "vehicle": asdict(sc.vehicle),
             "coordinates": sc.coordinates,  # Section V (docs/section5.md)
+            **({"plant": sc.plant.as_table()} if not sc.plant.nominal else {}),
             **({"terminal": sc.terminal, "alpha_rule": sc.alpha_rule, "epsilon_rule": sc.epsilon_rule,
                 "q_eps": sc.q_eps, "Q_eps": sc.Q_eps, "epsilon_max": sc.epsilon_max, "epsilon_offset": sc.epsilon_offset}
                if sc.coordinates == "error" else {}),
@@ -113,6 +116,31 @@ def _guard(problem: MOMPCProblem, omega: np.ndarray, xi_next: np.ndarray, bound:
     return None
 
 
+def scenario_plant(scenario: Scenario) -> Plant:
+    """The plant of the scenario's ``[plant]`` section: the model (2) with its coefficients × (1 + mismatch) and a
+    constant current added to (ẋ, ẏ); the controller's own model when the section is empty."""
+    settings = scenario.plant
+    return Plant(scenario, vehicle=settings.vehicle(scenario.vehicle), current=settings.current_vector())
+
+
+def scenario_measurement(scenario: Scenario) -> Callable[[np.ndarray], np.ndarray] | None:
+    """ξ ↦ ξ + Gaussian noise of ``plant.noise`` on (x, y, ψ, u, v, r), from a generator seeded with
+    ``plant.noise_seed`` at every call of this function (one per run); None without noise. s (and ṡ) are the
+    controller's own, not measured."""
+    settings = scenario.plant
+    if settings.noise is None or not any(settings.noise):
+        return None
+    n = state_size(scenario)
+    rng = np.random.default_rng(settings.noise_seed)
+    sigma = np.zeros(n)
+    sigma[:6] = settings.noise
+
+    def measure(xi: np.ndarray) -> np.ndarray:
+        return np.asarray(xi, dtype=float) + sigma * rng.standard_normal(n)
+
+    return measure
+
+
 def run_closed_loop(
     problem: MOMPCProblem,
     solver: Solver,
@@ -126,12 +154,15 @@ def run_closed_loop(
 
     ``plant`` may differ from the controller's model (another vehicle, a current);
     ``measure`` maps the plant's state to what the controller is given (e.g. seeded
-    noise). Every step is guarded: an applied input outside its bounds, a non-finite
+    noise). Both default to the scenario's ``[plant]`` section (:func:`scenario_plant`,
+    :func:`scenario_measurement`). Every step is guarded: an applied input outside its bounds, a non-finite
     state, or a path error above ``max_path_error`` (default: the scenario's, else :func:`divergence_bound`)
     ends the run; the step's row then carries that status and ``log.status`` its kind.
     """
     sc = problem.scenario
-    plant = plant or Plant(sc)
+    plant = plant or scenario_plant(sc)
+    if measure is None:
+        measure = scenario_measurement(sc)
     steps = sc.steps if steps is None else steps
     if max_path_error is None:
         max_path_error = sc.max_path_error
@@ -188,7 +219,6 @@ def stderr_progress(label: str, every: int = 20) -> Callable[[int, int, dict], N
     return report
 
 
-RUN_FILES = ("trajectory.csv", "summary.json", "path.csv", "run.json")
 MANIFEST = "manifest.json"
 
 
@@ -221,7 +251,8 @@ def write_run(log: ClosedLoopLog, out_dir: str | FsPath, record: dict | None = N
               ({"s": sv, **dict(zip("xy", map(float, log.problem.path_point(sv))))} for sv in s_grid))
     label = label or (record or {}).get("label") or log.problem.scenario.name
     meta = log.meta()
-    write_json(out / "run.json", {"label": label, **meta, "backend_record": record})
+    key = run_key(meta, record)
+    write_json(out / "run.json", {"label": label, **meta, "backend_record": record, "run_key": key})
     files = {name: hashlib.sha256((out / name).read_bytes()).hexdigest() for name in RUN_FILES}
-    write_json(out / MANIFEST, {"run_key": run_key(meta, record), "files": files, "complete": True})
+    write_json(out / MANIFEST, {"run_key": key, "files": files, "complete": True})
     return summary

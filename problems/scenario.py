@@ -6,8 +6,9 @@ format is documented for users in ``docs/formats.md``.
 
 from __future__ import annotations
 
+import math
 import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path as FsPath
 from typing import Any
@@ -43,7 +44,13 @@ MAX_HORIZON = 200
 MAX_INITIAL_SPEED = 5.0  # |u|, |v| [m/s]
 MAX_INITIAL_YAW_RATE = 5.0  # |r| [rad/s]
 MAX_STEPS = 1_000_000  # closed-loop steps, round(duration / dt)
-SECTIONS = ("vehicle", "path", "mpc", "bounds", "initial", "sim", "solver")
+SECTIONS = ("vehicle", "path", "mpc", "bounds", "initial", "sim", "solver", "plant")
+PLANT_KEYS = ("current", "current_direction", "mismatch", "noise", "noise_seed")
+# A current beyond the Falcon's top speed under full thrust (1.4 m/s surge) makes path following impossible;
+# MAX_CURRENT leaves room for studies of that regime.
+MAX_CURRENT = 5.0  # [m/s]
+MISMATCH_RANGE = (-0.9, 10.0)  # plant coefficients between 0.1× and 11× the model's
+MAX_NOISE_SEED = 2**63 - 1
 # Section V keys (docs/section5.md); all but the first only with coordinates = "error".
 SECTION5_KEYS = ("coordinates", "terminal", "terminal_box", "alpha_rule", "epsilon_rule", "q_eps", "Q_eps",
                  "epsilon_max", "epsilon_offset")
@@ -52,6 +59,73 @@ MPC_KEYS = (
     "Q1", "Q2", "P1", "P2", "R1", "R2", "beta", "K", "alpha", "epsilon", "epsilon_rel", "u_ref",
     *SECTION5_KEYS,
 )
+
+
+@dataclass(frozen=True)
+class PlantSettings:
+    """Where the simulated plant differs from the controller's model (the ``[plant]`` section); the default is none."""
+
+    current: float = 0.0  # speed of a constant ocean current [m/s]
+    current_direction: float = 0.0  # where it flows toward [deg], counter-clockwise from +x
+    mismatch: float = 0.0  # every plant coefficient of (2) is the model's × (1 + mismatch)
+    noise: tuple[float, ...] | None = None  # σ of the measured (x, y, ψ, u, v, r); s (and ṡ) are not measured
+    noise_seed: int = 0
+
+    @property
+    def nominal(self) -> bool:
+        """Whether the plant is the controller's model, measured exactly."""
+        return not self.as_table()
+
+    def current_vector(self) -> tuple[float, float]:
+        """The current's inertial-frame velocity (ẋ, ẏ) [m/s]."""
+        a = math.radians(self.current_direction)
+        return (self.current * math.cos(a), self.current * math.sin(a)) if self.current else (0.0, 0.0)
+
+    def vehicle(self, model: Vehicle) -> Vehicle:
+        """The plant's coefficients: the model's times 1 + mismatch."""
+        if not self.mismatch:
+            return model
+        f = 1.0 + self.mismatch
+        return replace(model, **{k.name: getattr(model, k.name) * f for k in fields(model)})
+
+    def as_table(self) -> dict[str, Any]:
+        """The ``[plant]`` table that parses back to these settings (only the keys in effect)."""
+        out: dict[str, Any] = {}
+        if self.current:
+            out.update(current=self.current, current_direction=self.current_direction)
+        if self.mismatch:
+            out["mismatch"] = self.mismatch
+        if self.noise is not None and any(self.noise):
+            out.update(noise=list(self.noise), noise_seed=self.noise_seed)
+        return out
+
+
+def parse_plant(table: dict) -> PlantSettings:
+    """The ``[plant]`` table: ranges checked, each error naming ``plant.<key>``."""
+    for key in table:
+        if key not in PLANT_KEYS:
+            raise ScenarioError(f"plant.{key}", f"unknown key (keys: {', '.join(PLANT_KEYS)})")
+    current = number("plant.current", table.get("current", 0.0), nonneg=True)
+    if current > MAX_CURRENT:
+        raise ScenarioError("plant.current", f"must be <= {MAX_CURRENT:g} m/s, got {current:g}")
+    if "current_direction" in table and "current" not in table:
+        raise ScenarioError("plant.current_direction", "only with plant.current")
+    direction = number("plant.current_direction", table.get("current_direction", 0.0))
+    if not -360.0 <= direction <= 360.0:
+        raise ScenarioError("plant.current_direction", f"must lie in [-360, 360] degrees, got {direction:g}")
+    mismatch = number("plant.mismatch", table.get("mismatch", 0.0))
+    lo, hi = MISMATCH_RANGE
+    if not lo <= mismatch <= hi:
+        raise ScenarioError("plant.mismatch", f"must lie in [{lo:g}, {hi:g}], got {mismatch:g}")
+    noise = None
+    if "noise" in table:
+        if not isinstance(table["noise"], (list, tuple)) or len(table["noise"]) != 6:
+            raise ScenarioError("plant.noise", "must be 6 numbers: σ of x, y, ψ, u, v, r")
+        noise = vector("plant.noise", table["noise"], 6, nonneg=True)
+    elif "noise_seed" in table:
+        raise ScenarioError("plant.noise_seed", "only with plant.noise")
+    seed = integer("plant.noise_seed", table.get("noise_seed", 0), 0, MAX_NOISE_SEED)
+    return PlantSettings(current, direction, mismatch, noise, seed)
 
 
 @dataclass(frozen=True)
@@ -92,6 +166,7 @@ class Scenario:
     Q_eps: tuple[float, ...] | None = None  # an absolute diag(Q_ε) on (x̃, ỹ, ψ̃, ũ, ṽ, r̃), replacing q_eps · Q1
     epsilon_max: float | None = None  # Theorem 3's ε clamped from above at this (the authors' code: 15)
     epsilon_offset: float = 0.0  # a constant added to Theorem 3's ε after the clamp (the authors' code: 5)
+    plant: PlantSettings = field(default_factory=PlantSettings)  # the simulated plant's differences from the model
 
     @property
     def steps(self) -> int:
@@ -198,6 +273,7 @@ def parse_scenario(data: dict, name: str = "scenario") -> Scenario:
     if not duration / dt <= MAX_STEPS:
         raise ScenarioError("sim.duration", f"gives {duration / dt:.3g} steps of mpc.dt; at most {MAX_STEPS}")
     solver_options = dict(_table(data, "solver", None))
+    plant = parse_plant(_table(data, "plant", None))
 
     return Scenario(
         vehicle=vehicle, path=path, horizon=horizon, dt=dt, formulation=formulation,
@@ -209,7 +285,7 @@ def parse_scenario(data: dict, name: str = "scenario") -> Scenario:
         K=vector("mpc.K", mpc.get("K", [1.0, 1.0, 1.0]), 3, nonneg=True),
         alpha=alpha, epsilon=epsilon, epsilon_rel=epsilon_rel,
         u_ref=number("mpc.u_ref", mpc.get("u_ref", 1.0), positive=True),
-        solver_options=solver_options, name=name, **section5,
+        solver_options=solver_options, name=name, plant=plant, **section5,
     )
 
 

@@ -195,7 +195,8 @@ RUN = ObjectSchema("run.json", {
     "conventions": _opt("string"), "switches": _opt("object"), "beta": _opt("number"), "alpha": _opt("number"),
     "horizon": _opt("integer"), "dt": _opt("number"), "weights": _opt("string"), "path": _opt("object"),
     "coordinates": _opt("string"), "solver_options": _opt("object"),
-    "backend_record": _opt(BACKEND_RECORD), "vehicle": _opt(VEHICLE),
+    "backend_record": _opt(BACKEND_RECORD), "vehicle": _opt(VEHICLE), "run_key": _opt("string"),
+    "plant": _opt("object"),
 })
 SUMMARY = ObjectSchema("summary.json", {
     **{k: _opt("integer") for k in ("steps", "failed_steps", "J1_star_increases")},
@@ -205,6 +206,12 @@ SUMMARY = ObjectSchema("summary.json", {
         "median_solve_time_s", "p95_solve_time_s", "max_solve_time_s", "convergence_time_s",
         "integrated_path_error", "max_constraint_violation", "failed_fraction", "mean_solve_time_s",
         "max_iterations", "mean_iterations")},
+})
+# A run directory's manifest, written last by the run's writer: the run key (also in run.json) and the
+# sha256 of each of RUN_FILES. A directory is read only when its manifest is complete and matches.
+RUN_FILES = ("trajectory.csv", "summary.json", "path.csv", "run.json")
+MANIFEST = ObjectSchema("manifest.json", {
+    "run_key": _req("string"), "files": _req(MapOf("string")), "complete": _req("boolean"),
 })
 ENVIRONMENT = ObjectSchema("environment.json", {
     "date_utc": _req("string"), "cpu_model": _req("string", True), "cpu_count": _req("integer", True),

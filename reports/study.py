@@ -514,11 +514,6 @@ def _notes(study: Study) -> list[str]:
     if missing:
         notes.append(f"{missing} of the study's {len(study.manifest['run_keys'])} runs have no row yet (the study "
                      "was interrupted): re-run the same command to finish it.")
-    if "reproducible" in runs and (runs["reproducible"] == 0).any():
-        fams = sorted(set(runs.loc[runs["reproducible"] == 0, "family"]))
-        notes.append(f"Families {', '.join(fams)} change the plant only (current, parametric mismatch or measurement "
-                     "noise): `mompc simulate` of their scenario files runs the nominal plant and does not reproduce "
-                     "them (each file says so).")
     return notes
 
 

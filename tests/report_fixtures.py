@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -28,6 +29,24 @@ def backend_record(solver: str) -> dict:
         "capabilities": {"objective_bounds": True, "state_bounds": solver == "ipopt", "multipliers": True, "rti": False},
         "stats": {"qp_time_s": {"unit": "s", "meaning": "time in the QP solver"}},
     }
+
+
+RUN_FILES = ("trajectory.csv", "summary.json", "path.csv", "run.json")
+
+
+def seal(d: Path) -> Path:
+    """Write run directory ``d``'s manifest (docs/formats.md) for the files as they are now."""
+    try:
+        meta = json.loads((d / "run.json").read_bytes())
+    except ValueError:  # a damaged run.json (fuzzing) is sealed as it is
+        meta = None
+    if isinstance(meta, dict):
+        meta.setdefault("run_key", f"fixture-{d.name}")
+        (d / "run.json").write_text(json.dumps(meta))
+    key = meta.get("run_key") if isinstance(meta, dict) else "fixture"
+    files = {n: hashlib.sha256((d / n).read_bytes()).hexdigest() for n in RUN_FILES if (d / n).is_file()}
+    (d / "manifest.json").write_text(json.dumps({"run_key": key, "files": files, "complete": True}))
+    return d
 
 
 def write_run(root: Path, scenario: str, solver: str, old_format: bool = False) -> Path:
@@ -65,7 +84,7 @@ def write_run_dir(d: Path, scenario: str, solver: str, old_format: bool = False,
         "steps": 5, "failed_steps": SUCCESS[solver].count(False), "final_path_error": 0.01,
         "rms_path_error_second_half": 0.02 if solver == "ipopt" else 0.03, "mean_surge_last_5s": 0.4,
     }))
-    return d
+    return seal(d)
 
 
 def write_results(root: Path, old_format: bool = False) -> Path:

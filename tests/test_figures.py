@@ -12,6 +12,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from tests.report_fixtures import seal
+
 from reports.figures import (
     Run,
     load_run,
@@ -68,7 +70,7 @@ def make_run_dir(root: Path, name: str, formulation: str, steps: int = 12, faile
     }
     (d / "run.json").write_text(json.dumps(meta))
     (d / "summary.json").write_text(json.dumps({"mean_solve_time_s": 0.02}))
-    return d
+    return seal(d)
 
 
 @pytest.fixture

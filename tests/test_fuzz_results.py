@@ -1,10 +1,12 @@
 """Result files are untrusted input: hypothesis-generated ones never give a traceback or a file outside --out.
 
-MOMPC_FUZZ_RESULTS sets the number of cases (default 100, to keep the suite within its time on 2 cores).
+MOMPC_FUZZ_RESULTS sets the number of cases (default 200; bench/test_fuzz.py runs 2000).
 Each case writes a small result tree (a closed-loop run directory, a scaling table, a
 summary), with fields replaced by wrong types, cut short, named to escape, NaN or huge,
 and runs `mompc report` on it: the exit code is 0 or 2, an error is one line naming
-the file, and nothing appears outside the output directory.
+the file, and nothing appears outside the output directory. In half the cases the damaged
+run directories get a fresh manifest afterwards (as a forger would write), so that the damage
+reaches the typed readers instead of stopping at the manifest's hashes.
 """
 
 from __future__ import annotations
@@ -12,17 +14,18 @@ from __future__ import annotations
 import json
 import os
 
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from bench.cli import main
-from tests.report_fixtures import write_results
+from tests.report_fixtures import seal, write_results
 
-CASES = int(os.environ.get("MOMPC_FUZZ_RESULTS", "100"))
+CASES = int(os.environ.get("MOMPC_FUZZ_RESULTS", "200"))
 NASTY = st.one_of(st.none(), st.booleans(), st.integers(-10**18, 10**18), st.floats(allow_nan=True),
                   st.text(max_size=12), st.just("x/../../../../../../tmp/mompc_escape"), st.just("nan"),
                   st.lists(st.integers(), max_size=3), st.dictionaries(st.text(max_size=3), st.integers(), max_size=2))
-FILES = ("run.json", "summary.json", "trajectory.csv", "path.csv", "scaling.csv", "solves.csv", "bench.json")
+FILES = ("run.json", "summary.json", "trajectory.csv", "path.csv", "manifest.json", "scaling.csv", "solves.csv",
+         "bench.json")
 
 
 @st.composite
@@ -41,7 +44,10 @@ def _apply(root, file, how, key, value, cut):
     elif how == "whole":
         path.write_text(json.dumps(value) if file.endswith(".json") else str(value))
     elif file.endswith(".json"):
-        data = json.loads(text)
+        try:
+            data = json.loads(text)
+        except ValueError:  # already damaged by an earlier hit
+            return
         if isinstance(data, dict):
             target = key if how == "replace_key" else next(iter(data), key)
             data[target if how == "cell" else next(iter(sorted(data)), key)] = value
@@ -55,13 +61,20 @@ def _apply(root, file, how, key, value, cut):
         path.write_text("\n".join(lines) + "\n")
 
 
-@settings(max_examples=CASES, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
-@given(hits=st.lists(damage(), min_size=1, max_size=3))
-def test_malformed_result_files(tmp_path_factory, capsys, hits):
+# No shrinking: a failure is reported as drawn (with its reproduce_failure blob) instead of
+# spending five minutes or more of the suite's time on a smaller example.
+@settings(max_examples=CASES, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck),
+          phases=(Phase.explicit, Phase.reuse, Phase.generate))
+@given(hits=st.lists(damage(), min_size=1, max_size=3), reseal=st.booleans())
+def test_malformed_result_files(tmp_path_factory, capsys, hits, reseal):
     base = tmp_path_factory.mktemp("case")
     root = write_results(base / "results")
     for hit in hits:
         _apply(root, *hit)
+    if reseal:
+        for manifest in root.rglob("manifest.json"):
+            if (manifest.parent / "run.json").is_file():
+                seal(manifest.parent)
     out = base / "out"
     before = set(p for p in base.parent.iterdir())
     rc = main(["report", str(root), "--out", str(out)])

@@ -90,6 +90,33 @@ def test_a_reused_run_directory_holds_only_the_new_run(tmp_path):
     assert np.isfinite(json.loads((tmp_path / "summary.json").read_text())["final_path_error"])
 
 
+def test_a_run_directory_is_read_only_with_its_manifest(tmp_path):
+    """A killed run (no manifest), a file edited afterwards, or run.json of another run: refused, one line each."""
+    import shutil
+
+    from reports.read import ResultFileError
+    from reports.runs import load_run
+
+    pb = build_problem(load_builtin("paper-ws").with_(horizon=5))
+    for name, steps in (("a", 2), ("b", 3)):
+        write_run(run_closed_loop(pb, make_solver("ipopt"), steps=steps), tmp_path / name)
+    assert len(load_run(tmp_path / "a").traj) == 3
+    cases = {
+        "killed": (lambda d: (d / "manifest.json").unlink(), r"manifest.json: file: missing"),
+        "edited": (lambda d: (d / "summary.json").write_text('{"steps": 99}'), r"summary.json: sha256: differs"),
+        "mixed": (lambda d: shutil.copy(tmp_path / "b" / "trajectory.csv", d), r"trajectory.csv: sha256: differs"),
+        "unfinished": (lambda d: (d / "manifest.json").write_text(
+            json.dumps({**json.loads((d / "manifest.json").read_text()), "complete": False})), r"complete: not true"),
+    }
+    for case, (damage, message) in cases.items():
+        d = tmp_path / case
+        shutil.copytree(tmp_path / "a", d)
+        damage(d)
+        with pytest.raises(ResultFileError, match=message):
+            load_run(d)
+        assert main(["report", str(d), "--out", str(tmp_path / f"out-{case}")]) == 2
+
+
 @pytest.mark.parametrize("name", ["ipopt", "sqp-piqp", "pmp-newton"])
 def test_a_solve_past_its_time_limit_is_a_timeout(name):
     """The common option time_limit: the solve stops with status timeout, the closed loop goes on."""

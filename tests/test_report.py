@@ -9,7 +9,7 @@ from bench.cli import main
 from reports.comparison import (
     benchmark_table, closed_loop_table, format_cell, headline_table, load_results, shifted_geometric_mean, solve_table, write_report,
 )
-from tests.report_fixtures import TIMES, write_results
+from tests.report_fixtures import TIMES, seal, write_results
 
 
 def test_shifted_geometric_mean_by_hand():
@@ -123,6 +123,7 @@ def test_a_run_ended_by_a_guard_shows_its_status(tmp_path):
     src = write_results(tmp_path / "in")
     summary = src / "runs" / "synt-ws" / "fastqp" / "summary.json"
     summary.write_text(json.dumps({**json.loads(summary.read_text()), "run_status": "diverged"}))
+    seal(summary.parent)
     write_report(load_results([src]), tmp_path / "o")
     md = (tmp_path / "o" / "README.md").read_text()
     assert "run status" in md and "| diverged |" in md

@@ -10,7 +10,7 @@ import pytest
 
 from reports.comparison import benchmark_table, closed_loop_table, load_results, solve_table, write_report
 from reports.comparison.notes import number, tolerance_sentence
-from tests.report_fixtures import write_results
+from tests.report_fixtures import seal, write_results
 
 REPORTS = Path(__file__).resolve().parents[1] / "reports"
 
@@ -21,6 +21,7 @@ def make_reference(src: Path, solver: str) -> None:
         meta = json.loads(run_json.read_text())
         meta["backend_record"]["reference"] = meta["backend_record"]["name"] == solver
         run_json.write_text(json.dumps(meta))
+        seal(run_json.parent)
     bench = json.loads((src / "bench.json").read_text())
     for b in bench["benchmarks"]:
         b["extra_info"]["reference"] = b["params"]["config"] == solver

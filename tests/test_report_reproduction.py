@@ -9,7 +9,7 @@ import pytest
 
 from reports.read import EXPERIMENTS, read_table
 from reports.reproduction import claims_by_variant, findings, holding_thrust, variant_order, write_reproduction_report
-from tests.report_fixtures import VEHICLE, write_reproduction, write_run_dir
+from tests.report_fixtures import VEHICLE, seal, write_reproduction, write_run_dir
 
 
 def test_holding_thrust_by_hand():
@@ -113,6 +113,7 @@ def test_reproduction_report_with_variants(tmp_path):
     traj = pd.read_csv(root / "runs" / "ws-authors-ff-full-beta1" / "trajectory.csv")
     traj.loc[0, ["vs", "Fr"]] = [1.58018, -497.4905]
     traj.to_csv(root / "runs" / "ws-authors-ff-full-beta1" / "trajectory.csv", index=False)
+    seal(root / "runs" / "ws-authors-ff-full-beta1")
     write_run_dir(root / "runs" / "lo-authors-section5", "authors-lo-section5", "ipopt", label="lo-authors-section5",
                   formulation="lo", coordinates="error", switches={"path_dynamics": "second-order"},
                   backend=None, backend_record=None)

@@ -64,7 +64,7 @@ def test_names_in_the_page_are_escaped(tmp_path):
     import json
 
     from reports.comparison import load_results, write_report
-    from tests.report_fixtures import write_results
+    from tests.report_fixtures import seal, write_results
 
     src = write_results(tmp_path / "in")
     evil = '<script>alert("x")</script>'
@@ -72,6 +72,7 @@ def test_names_in_the_page_are_escaped(tmp_path):
         meta = json.loads(run_json.read_text())
         meta["scenario"] = evil
         run_json.write_text(json.dumps(meta))
+        seal(run_json.parent)
     write_report(load_results([src]), tmp_path / "o")
     page = (tmp_path / "o" / "index.html").read_text()
     assert "<script>" not in page and "&lt;script&gt;" in page

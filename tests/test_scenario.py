@@ -81,6 +81,18 @@ def test_lo_delta():
     ({"bounds": {"vs_min": 1.0, "vs_max": 0.5}}, "bounds.vs_min"),
     ({"vehicle": {"D_u": -1}}, "vehicle.D_u"),
     ({"path": {"type": "circle", "radius": -1}}, "path.radius"),
+    ({"plant": {"current": -0.1}}, "plant.current"),
+    ({"plant": {"current": 5.5}}, "plant.current"),
+    ({"plant": {"current_direction": 90.0}}, "plant.current_direction"),
+    ({"plant": {"current": 0.2, "current_direction": 400.0}}, "plant.current_direction"),
+    ({"plant": {"mismatch": -0.95}}, "plant.mismatch"),
+    ({"plant": {"mismatch": 50}}, "plant.mismatch"),
+    ({"plant": {"noise": [0.1] * 5}}, "plant.noise"),
+    ({"plant": {"noise": [0.1, 0.1, 0.1, 0.1, 0.1, -0.1]}}, "plant.noise"),
+    ({"plant": {"noise_seed": 3}}, "plant.noise_seed"),
+    ({"plant": {"noise": [0.1] * 6, "noise_seed": -1}}, "plant.noise_seed"),
+    ({"plant": {"noise": [0.1] * 6, "noise_seed": 1.5}}, "plant.noise_seed"),
+    ({"plant": {"drift": 1.0}}, "plant.drift"),
 ])
 def test_bad_values_name_their_field(sections, field):
     with pytest.raises(ScenarioError) as err:
@@ -102,3 +114,46 @@ def test_scenario_keeps_its_name():
 
     assert parse_scenario({k: dict(v) for k, v in BASE.items()}, name="mine").name == "mine"
     assert load_builtin("authors-lo-section5").name == "authors-lo-section5"
+
+
+def test_plant_section():
+    """[plant]: the plant differs from the controller's model; the default is the model, measured exactly."""
+    import math
+
+    import numpy as np
+
+    from bench.closed_loop import scenario_measurement, scenario_plant
+    from problems.problem import state_size
+
+    nominal = _with()
+    assert nominal.plant.nominal and nominal.plant.as_table() == {} and scenario_measurement(nominal) is None
+    sc = _with(plant={"current": 0.3, "current_direction": 90.0, "mismatch": 0.2, "noise": [0.1] * 6,
+                      "noise_seed": 7})
+    assert not sc.plant.nominal
+    assert sc.plant.current_vector() == pytest.approx((0.0, 0.3), abs=1e-15)
+    assert sc.plant.vehicle(sc.vehicle).D_u == pytest.approx(1.2 * sc.vehicle.D_u, rel=1e-15)
+    assert _with(plant=sc.plant.as_table()).plant == sc.plant  # the table the study writes parses back
+    # At rest with no input only the current moves the vehicle: dt · 0.3 m/s toward +y.
+    xi = np.zeros(state_size(sc))
+    moved = scenario_plant(sc).step(xi, np.zeros(4))
+    assert moved[:2] == pytest.approx((0.0, 0.3 * sc.dt), abs=1e-12)
+    assert np.all(scenario_plant(nominal).step(xi, np.zeros(4)) == 0.0)
+    # The noise is seeded per run: two runs see the same measurements, another seed others.
+    a, b = scenario_measurement(sc), scenario_measurement(sc)
+    seen = [a(xi) for _ in range(3)]
+    assert all(np.array_equal(x, b(xi)) for x in seen) and not np.array_equal(seen[0], seen[1])
+    assert np.all(seen[0][6:] == 0.0) and np.std([x[:6] for x in seen]) > 0
+    other = _with(plant={"noise": [0.1] * 6, "noise_seed": 8})
+    assert not np.array_equal(scenario_measurement(other)(xi), seen[0])
+    assert math.isclose(_with(plant={"noise": [0.0] * 6}).plant.noise[0], 0.0) and _with(
+        plant={"noise": [0.0] * 6}).plant.nominal
+
+
+def test_bad_plant_key_is_one_line_and_exit_2(tmp_path, capsys):
+    from bench.cli import main
+
+    f = tmp_path / "bad.toml"
+    f.write_text('[path]\ntype = "sinusoid"\n[initial]\nstate = [0.5, 0, 0, 0, 0, 0]\n[plant]\nmismatch = 50\n')
+    assert main(["simulate", str(f), "--solver", "ipopt", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: plant.mismatch: ") and err.count("\n") == 1, err

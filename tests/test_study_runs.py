@@ -64,7 +64,7 @@ def test_smoke_set_on_the_local_pool(smoke, capsys):
     assert len(rows) == 12 and set(rows["status"]) == {"ok"}
     assert set(rows["workers"]) == {2} and rows["worker"].nunique() == 2
     assert set(rows["family"]) == {"nominal", "lo", "initial", "current", "mismatch", "noise"}
-    assert (rows.loc[rows["family"].isin(["current", "mismatch", "noise"]), "reproducible"] == 0).all()
+    assert (rows["reproducible"] == 1).all()
     # the robustness families change the closed loop
     nominal = rows[(rows["family"] == "nominal") & (rows["solver"] == "ipopt")]["rms_path_error"].iloc[0]
     for fam in ("current", "mismatch", "noise"):
@@ -84,13 +84,17 @@ def test_smoke_set_on_the_local_pool(smoke, capsys):
     assert (_rows(smoke)["finished_at"] == before).all()
 
 
-def test_a_row_is_mompc_simulate_of_its_scenario_file(smoke, tmp_path):
+@pytest.mark.parametrize("family", ["nominal", "current", "mismatch", "noise"])
+def test_a_row_is_mompc_simulate_of_its_scenario_file(smoke, tmp_path, family):
+    """The scenario file holds the run, the plant's current, mismatch and measurement noise included."""
     rows = _rows(smoke)
-    row = rows[(rows["family"] == "nominal") & (rows["solver"] == "ipopt")].iloc[0]
-    assert row["reproducible"] == 1
+    row = rows[(rows["family"] == family) & (rows["solver"] == "ipopt")].iloc[0]
+    assert row["reproducible"] == 1 and (family == "nominal") == pd.isna(row["plant"])
     out = tmp_path / "sim"
     assert main(["simulate", str(smoke / row["scenario_file"]), "--solver", "ipopt", "--out", str(out)]) == 0
     summary = json.loads((out / "summary.json").read_text())
+    if family != "nominal":
+        assert json.loads((out / "run.json").read_text())["plant"] == json.loads(row["plant"])
     for col, key in (("rms_path_error", "rms_path_error_second_half"), ("final_path_error", "final_path_error"),
                      ("mean_surge_last_5s", "mean_surge_last_5s"), ("max_bound_violation", "max_constraint_violation"),
                      ("steps", "steps"), ("failed_steps", "failed_steps")):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from bench.cli import main
-from bench.study import parse_spec, builtin_test_set
+from bench.study import builtin_test_set, load_spec, parse_spec
 from bench.study.runner import scenario_file
 from bench.study.spec import scenario_text
 from problems.errors import ScenarioError
@@ -74,7 +74,7 @@ def test_start_keys_place_the_vehicle_relative_to_the_path():
 
 
 def test_generated_scenario_files_are_scenarios(tmp_path):
-    """Every generated scenario, written out, parses to the scenario the run used; plant-only settings say so."""
+    """Every generated scenario, written out, parses to the scenario the run used, its [plant] section included."""
     spec = parse_spec(builtin_test_set("standard"))
     points = spec.points()
     assert len(points) == 93 and len(spec.runs()) == 93 * len(spec.solvers)
@@ -84,8 +84,8 @@ def test_generated_scenario_files_are_scenarios(tmp_path):
         f = tmp_path / scenario_file(p).split("/")[1]
         text = scenario_text(p)
         f.write_text(text)
-        assert load_scenario(f) == parse_scenario(p.scenario, name=f.stem)
-        assert ("NOT REPRODUCED BY `mompc simulate`" in text) == bool(p.plant)
+        assert load_scenario(f) == parse_scenario(p.tables(), name=f.stem)
+        assert load_scenario(f).plant.as_table() == p.plant and load_scenario(f).plant.nominal == (not p.plant)
     with_options = scenario_text(points[0], "ipopt", {"tol": 1e-9})
     assert tomllib.loads(with_options)["solver"] == {"tol": 1e-9}
     assert {p.plant.get("current") for p in points if p.family == "current"} == {0.1, 0.3}
@@ -106,6 +106,9 @@ def test_generated_scenario_files_are_scenarios(tmp_path):
     ('[grid]\n"path.type" = ["spiral"]', "grid.path.type"),
     ('[set]\n"plant.mismatch" = 50', "set.plant.mismatch"),
     ('[set]\n"plant.noise" = [1, 2]', "set.plant.noise"),
+    ('[grid]\n"plant.current" = [0.1, -0.1]', "grid.plant.current"),
+    ('[set]\n"plant.current_direction" = 90.0', "set.plant.current_direction"),
+    ('[set]\n"plant.noise_seed" = 2', "set.plant.noise_seed"),
     ('[set]\n"solver.tol" = 1e-9', "set.solver.tol"),
     ('[random]\ndraws = 2\n"mpc.beta" = {gamma = [1, 2]}', "random.mpc.beta"),
     ('[random]\ndraws = 0', "random.draws"),
@@ -137,3 +140,26 @@ def test_bad_command_lines(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.startswith(expected) and err.count("\n") == 1, err
     assert not (tmp_path / "o").exists()
+
+
+def test_plant_keys_of_the_base_and_the_spec_merge(tmp_path):
+    """A base scenario's [plant] is the start; the spec's plant.* override it key by key; noise seeds default to the
+    study's seed."""
+    base = tmp_path / "base.toml"
+    base.write_text('[path]\ntype = "line"\n[initial]\nstate = [0.0, 0.5, 0, 0, 0, 0]\n'
+                    '[plant]\ncurrent = 0.2\ncurrent_direction = 45.0\nmismatch = 0.1\n')
+    spec = tmp_path / "s.toml"
+    spec.write_text('[study]\nbase = "base.toml"\nsolvers = ["ipopt"]\nseed = 5\n'
+                    '[grid]\n"plant.mismatch" = [0.0, 0.3]\n"plant.noise" = [[0.1, 0.1, 0.0, 0.0, 0.0, 0.0]]\n')
+    points = load_spec(spec).points()
+    assert [p.plant for p in points] == [
+        {"current": 0.2, "current_direction": 45.0, "noise": [0.1, 0.1, 0.0, 0.0, 0.0, 0.0], "noise_seed": 5},
+        {"current": 0.2, "current_direction": 45.0, "mismatch": 0.3, "noise": [0.1, 0.1, 0.0, 0.0, 0.0, 0.0],
+         "noise_seed": 5}]
+    assert "plant" not in points[0].scenario and points[0].structure_key() == points[1].structure_key()
+    assert tomllib.loads(scenario_text(points[1]))["plant"] == points[1].plant
+    base.write_text(base.read_text().replace("mismatch = 0.1", "mismatch = 20.0"))
+    spec.write_text(spec.read_text().replace('"plant.mismatch" = [0.0, 0.3]\n', ""))
+    with pytest.raises(ScenarioError) as info:
+        load_spec(spec)
+    assert info.value.field == "base.plant.mismatch"

@@ -101,7 +101,8 @@ def _row(spec_name: str, run: RunSpec, result: dict, traj: str | None, env_id: s
     row.update({
         "run_key": run.run_key, "study": spec_name, "family": run.family, "scenario_id": run.point.scenario_id,
         "scenario_file": scenario_file(run.point, run.label, run.options),
-        "reproducible": int(run.point.reproducible), "plant": run.point.plant or None,
+        # The scenario file carries the [plant] table too: `mompc simulate` of it reproduces every run.
+        "reproducible": 1, "plant": run.point.plant or None,
         "axis_values": jsonable(run.point.values), "role": run.role, "solver": run.label,
         "backend": backend,
         "options": run.resolved_options, "repeat": run.repeat,

@@ -39,9 +39,10 @@ Keys are scenario keys (``section.key``, ``section.key[i]`` for one entry of a l
 * ``plant.current`` (m/s) and ``plant.current_direction`` (degrees, the direction the
   current flows toward, counter-clockwise from +x), ``plant.mismatch`` (every plant
   coefficient times 1 + mismatch against the model's), ``plant.noise`` (σ of the
-  measured (x, y, ψ, u, v, r), 6 numbers) and ``plant.noise_seed``: the plant only.
-  ``mompc simulate`` cannot reproduce these (a scenario file has no plant section): the
-  generated scenario file says so in a comment, and rows carry ``reproducible = 0``.
+  measured (x, y, ψ, u, v, r), 6 numbers) and ``plant.noise_seed`` (default: the
+  study's seed): the plant only, the scenario's ``[plant]`` section (the base's, if it
+  has one, overridden key by key). The generated scenario file carries it, so
+  ``mompc simulate`` of that file reproduces the run.
 
 Changing ``path.type`` resets the path table to that type's defaults (PATH_DEFAULTS).
 Every bad value raises ScenarioError naming ``<section>.<key>`` of the spec.
@@ -69,7 +70,6 @@ from problems.errors import ScenarioError
 STUDY_KEYS = ("name", "base", "solvers", "steps", "time_limit_s", "repeats", "seed")
 SPEC_SECTIONS = ("study", "options", "set", "grid", "random", "family", "base_scenario")
 FAMILY_KEYS = ("name", "set", "grid", "random", "solvers")
-PLANT_KEYS = ("current", "current_direction", "mismatch", "noise", "noise_seed")
 START_KEYS = ("offset", "heading_error", "velocity", "s")
 # The fast configurations: the default solvers of a study (those available here).
 FAST = ("ipopt", "sqp-piqp-rti", "sqp-clarabel-rti", "pmp-cgmres")
@@ -86,7 +86,8 @@ PATH_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 # Scenario keys that change neither the OCP nor the problem's maps: problems differing only in these
 # share one built problem in a worker (bench/study/worker.py).
-NON_STRUCTURAL = {"initial": None, "sim": None, "solver": None, "mpc": ("beta", "alpha", "epsilon", "epsilon_rel")}
+NON_STRUCTURAL = {"initial": None, "sim": None, "solver": None, "plant": None,
+                  "mpc": ("beta", "alpha", "epsilon", "epsilon_rel")}
 _KEY = re.compile(r"^([a-z_]+)(?:\.([A-Za-z_0-9]+))?(?:\[(\d+)\])?$")
 _DISTRIBUTIONS = ("uniform", "loguniform", "normal", "choice", "integers")
 
@@ -106,18 +107,17 @@ class ScenarioPoint:
 
     family: str
     index: int  # within the family
-    scenario: dict  # the resolved scenario tables (every section but [solver])
-    plant: dict  # plant-only settings (PLANT_KEYS); {} for the nominal plant
+    scenario: dict  # the resolved scenario tables (every section but [solver] and [plant])
+    plant: dict  # the [plant] table (only the keys in effect); {} for the nominal plant
     values: dict  # the axis values that made it (spec keys -> value), for the report
 
     @property
     def scenario_id(self) -> str:
         return digest({"scenario": self.scenario, "plant": self.plant}, 12)
 
-    @property
-    def reproducible(self) -> bool:
-        """Whether ``mompc simulate`` of the written scenario file reproduces the run."""
-        return not self.plant
+    def tables(self) -> dict:
+        """The whole scenario, its [plant] table included: what the run parses and its file holds."""
+        return {**self.scenario, "plant": dict(self.plant)} if self.plant else dict(self.scenario)
 
     def structure_key(self) -> str:
         """The scenario without the keys that leave the built problem unchanged (NON_STRUCTURAL)."""
@@ -154,7 +154,7 @@ class RunSpec:
 
     def task(self) -> dict:
         """What a worker needs (plain data, picklable)."""
-        return {"run_key": self.run_key, "scenario": self.point.scenario, "plant": self.point.plant,
+        return {"run_key": self.run_key, "scenario": self.point.tables(),
                 "name": f"{self.point.family}-{self.point.scenario_id}", "label": self.label,
                 "options": self.options, "steps": self.steps, "time_limit_s": self.time_limit_s,
                 "structure": self.point.structure_key(), "role": self.role}
@@ -400,7 +400,7 @@ def _check_family(fam: dict) -> None:
 
 
 def _parse_key(where: str, key: str) -> tuple[str, str | None, int | None]:
-    from problems.scenario import SECTIONS
+    from problems.scenario import PLANT_KEYS, SECTIONS
 
     m = _KEY.match(key) if isinstance(key, str) else None
     if m is None:
@@ -499,7 +499,8 @@ def _point(spec: StudySpec, family: str, index: int, values: dict[str, tuple[str
 
     tables = copy.deepcopy(spec.base)
     start: dict[str, tuple[str, Any]] = {}
-    plant: dict[str, Any] = {}
+    base_plant = _table("base.plant", tables.pop("plant", {}))
+    plant = {k: (f"base.plant.{k}", v) for k, v in base_plant.items()}  # the spec's plant.* override these
     # Path type first (it resets the path table), then the rest in the spec's order.
     ordered = sorted(values.items(), key=lambda kv: kv[0] != "path.type" and kv[0] != "path")
     for key, (origin, value) in ordered:
@@ -574,39 +575,17 @@ def _apply_start(tables: dict, start: dict[str, tuple[str, Any]]) -> None:
 
 
 def _plant(given: dict[str, tuple[str, Any]], seed: int) -> dict:
-    """The plant-only settings: {} when nominal."""
-    out: dict[str, Any] = {}
-    for name, (where, value) in given.items():
-        if name == "noise":
-            if not isinstance(value, list) or len(value) != 6:
-                raise ScenarioError(where, "must be 6 numbers: σ of x, y, ψ, u, v, r")
-            sig = [_number(where, v) for v in value]
-            if min(sig) < 0:
-                raise ScenarioError(where, "σ must be >= 0")
-            if any(sig):
-                out["noise"] = sig
-        elif name == "noise_seed":
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ScenarioError(where, f"must be an integer >= 0, got {value!r}")
-            out["noise_seed"] = value
-        elif name == "mismatch":
-            m = _number(where, value)
-            if not -0.9 <= m <= 10:
-                raise ScenarioError(where, f"must lie in [-0.9, 10], got {m:g}")
-            if m:
-                out["mismatch"] = m
-        else:
-            out[name] = _number(where, value)
-    if not out.get("current"):
-        out.pop("current", None)
-        out.pop("current_direction", None)
-    else:
-        out.setdefault("current_direction", 0.0)
-    if "noise" in out:
-        out.setdefault("noise_seed", seed)
-    else:
-        out.pop("noise_seed", None)
-    return out
+    """The [plant] table of a point, checked as a scenario's (problems.scenario.parse_plant): {} when nominal."""
+    from problems.scenario import parse_plant
+
+    raw = {name: value for name, (_, value) in given.items()}
+    if "noise" in raw:
+        raw.setdefault("noise_seed", seed)
+    try:
+        return parse_plant(raw).as_table()
+    except ScenarioError as exc:
+        name = exc.field.removeprefix("plant.")
+        raise ScenarioError(given[name][0] if name in given else f"base.{exc.field}", exc.message) from None
 
 
 # -- writing scenarios ------------------------------------------------------------------------
@@ -646,15 +625,11 @@ def to_toml(tables: dict, header: Iterable[str] = ()) -> str:
 
 
 def scenario_text(point: ScenarioPoint, label: str | None = None, options: dict | None = None) -> str:
-    """The generated scenario as a scenario file ``mompc simulate`` accepts; plant settings as comments."""
+    """The generated scenario as a scenario file ``mompc simulate`` accepts, its [plant] table included."""
     header = [f"Generated by mompc study: family {point.family!r}, scenario {point.index}, id {point.scenario_id}."]
     if point.values:
         header.append("Axis values: " + ", ".join(f"{k} = {canonical(v)}" for k, v in point.values.items()))
-    if point.plant:
-        header.append("PLANT-ONLY SETTINGS, NOT REPRODUCED BY `mompc simulate` (no scenario key exists for them): "
-                      + canonical(point.plant))
-        header.append("`mompc simulate` of this file runs the nominal plant; the study's run did not.")
-    tables = dict(point.scenario)
+    tables = point.tables()
     if options:
         tables["solver"] = dict(options)
         header.append(f"Solver options of configuration {label}.")

@@ -25,8 +25,8 @@ noise          seeded Gaussian noise on the measured state, σ = NOISE_SIGMA, se
 random         40 seeded draws: path type, offset U[0, 3] m, heading error U[−π, π], β logU[0.1, 10]
 =============  ==========================================================================
 
-The robustness families (current, mismatch, noise) change the plant only; ``mompc simulate`` of
-their scenario files runs the nominal plant (the files say so).
+The robustness families (current, mismatch, noise) change the plant only: their scenario files'
+``[plant]`` section, which ``mompc simulate`` of those files runs too.
 """
 
 from __future__ import annotations

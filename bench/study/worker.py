@@ -14,7 +14,6 @@ run gets the cached problem with its own scenario (dataclasses.replace), and a f
 from __future__ import annotations
 
 import ctypes
-import inspect
 import math
 import os
 import socket
@@ -109,34 +108,13 @@ def problem_for(scenario, structure: str):
     return (built if built.scenario == scenario else replace(built, scenario=scenario)), hit
 
 
-def plant_for(scenario, structure: str, plant: dict):
-    """The plant of the run: the nominal Plant(scenario), or with a current and mismatched coefficients."""
-    from problems.plant import Plant
+def plant_for(scenario, structure: str):
+    """The run's plant (bench.closed_loop.scenario_plant), shared by the runs of one structure and plant."""
+    from bench.closed_loop import scenario_plant
 
-    vehicle = scenario.vehicle
-    current = (0.0, 0.0)
-    if plant.get("mismatch"):
-        f = 1.0 + plant["mismatch"]
-        vehicle = replace(vehicle, **{k: getattr(vehicle, k) * f for k in vehicle.__dataclass_fields__})
-    if plant.get("current"):
-        a = math.radians(plant.get("current_direction", 0.0))
-        current = (plant["current"] * math.cos(a), plant["current"] * math.sin(a))
-    key = f"{structure}|{vehicle}|{current}"
-    return _cached(_PLANTS, key, lambda: Plant(scenario, vehicle=vehicle, current=current))[0]
-
-
-def noise_function(plant: dict, n_state: int):
-    """ξ ↦ ξ + seeded Gaussian noise on (x, y, ψ, u, v, r); s (and ṡ) are the controller's own, not measured."""
-    if not plant.get("noise"):
-        return None
-    rng = np.random.default_rng(plant.get("noise_seed", 0))
-    sigma = np.zeros(n_state)
-    sigma[:6] = plant["noise"]
-
-    def measure(xi: np.ndarray) -> np.ndarray:
-        return np.asarray(xi, dtype=float) + sigma * rng.standard_normal(n_state)
-
-    return measure
+    settings = scenario.plant
+    key = f"{structure}|{settings.mismatch!r}|{settings.current_vector()!r}"
+    return _cached(_PLANTS, key, lambda: scenario_plant(scenario))[0]
 
 
 def _ms(values: np.ndarray, fn) -> float | None:
@@ -204,7 +182,6 @@ def execute(task: dict) -> dict:
 
 def _run(task: dict, t0: float) -> dict:
     from bench.closed_loop import run_closed_loop
-    from problems.problem import state_size
     from problems.scenario import parse_scenario
     from solvers import configuration
 
@@ -221,21 +198,15 @@ def _run(task: dict, t0: float) -> dict:
         config = configuration(task["label"])
     b0 = time.perf_counter()
     problem, hit = problem_for(scenario, task["structure"])
-    plant = plant_for(scenario, task["structure"], task["plant"])
+    plant = plant_for(scenario, task["structure"])
     solver = config.make(task["options"])
     build_s = time.perf_counter() - b0
-    kwargs = {}
-    measure = noise_function(task["plant"], state_size(scenario))
-    if measure is not None:
-        if "measure" not in inspect.signature(run_closed_loop).parameters:
-            raise RuntimeError("measurement noise needs bench.closed_loop.run_closed_loop(measure=...)")
-        kwargs["measure"] = measure
 
     def progress(k: int, steps: int, row: dict) -> None:
         if time.perf_counter() - t0 > limit:
             raise RunTimeout(f"past the time limit of {limit:g} s at step {k} of {steps}")
 
-    log = run_closed_loop(problem, solver, plant=plant, steps=int(task["steps"]), progress=progress, **kwargs)
+    log = run_closed_loop(problem, solver, plant=plant, steps=int(task["steps"]), progress=progress)
     m = log.metrics()
     applied = log.rows[:-1]
     figures = step_figures(applied, scenario.dt)
