@@ -163,7 +163,7 @@ def cmd_theorem1(args: argparse.Namespace) -> int:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     """The study of the paper's scenarios (bench/compare.py), its report, and the comparison report."""
-    from bench.compare import DEFAULT_SCENARIOS, HORIZONS, REPEATS, compare
+    from bench.compare import DEFAULT_SCENARIOS, HORIZONS, REPEATS, compare, default_configs
     from bench.study.command import finish, prepare_out, workers_arg
     from problems.scenario import builtin_names
     from problems.validate import integer
@@ -175,7 +175,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     repeats = REPEATS if args.repeats is None else integer("--repeats", args.repeats, 1, 100)
     workers = 1 if args.workers is None else workers_arg(args.workers)
     out = prepare_out(args.out)
-    configs = configurations(solvers)
+    configs = configurations(solvers) if solvers else default_configs()
     print(f"comparing {len(configs)} configurations ({', '.join(c.label for c in configs)}) "
           f"on {', '.join(scenarios or DEFAULT_SCENARIOS)}, {repeats} repeats", file=sys.stderr)
     outcome = compare(out, tuple(scenarios or DEFAULT_SCENARIOS), configs, () if args.no_scaling else HORIZONS,

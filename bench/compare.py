@@ -48,7 +48,7 @@ from bench.study.spec import DEFAULT_TIME_LIMIT_S, RunSpec, ScenarioPoint, Study
 from bench.theorem1 import cross_backend
 from problems.build import build_problem
 from problems.scenario import load_builtin
-from solvers import Configuration, configurations, reference, tight_options
+from solvers import Configuration, backends, configurations, configurations_of, reference, tight_options
 
 DEFAULT_SCENARIOS = ("paper-ws", "paper-lo")
 SAMPLE_EVERY = 20  # solve-study states: every 20th step of the reference closed loop
@@ -66,6 +66,19 @@ def _log(message: str) -> None:
 class CompareOutcome:
     results: Path
     study: StudyOutcome
+
+
+def default_configs() -> list[Configuration]:
+    """The comparison's configurations: every available default one, then the slow backends that state how
+    many closed-loop steps a comparison runs (``compare_steps``), as closed loops only."""
+    slow = [c for b in backends().values() if not b.default and b.compare_steps and b.availability() is None
+            for c in configurations_of(b)]
+    return configurations() + slow
+
+
+def _closed_loop_only(config: Configuration) -> bool:
+    """A backend run for a few closed-loop steps (compare_steps): no solve study, scaling or Theorem 1 cases."""
+    return bool(config.backend.compare_steps)
 
 
 def compare_runs(scenarios: tuple[str, ...], configs: list[Configuration], steps: int | None,
@@ -94,6 +107,8 @@ def compare_runs(scenarios: tuple[str, ...], configs: list[Configuration], steps
     for r in range(repeats):
         for p in points:
             for c in configs:
+                if r and _closed_loop_only(c):
+                    continue  # seconds per step: timed once, not repeated
                 role = "reference" if c.label == ref.label else "study"
                 runs.append(make_run(p, c.label, {}, steps_of(p, c), time_limit_s, r, role=role))
     return runs
@@ -157,7 +172,7 @@ def compare(out: Path, scenarios: tuple[str, ...] = DEFAULT_SCENARIOS, configs: 
             progress: Callable[[str], None] = _log, repeats: int = REPEATS, workers: int | None = 1,
             dask: str | None = None, fresh: bool = False, show_progress: bool = True) -> CompareOutcome:
     """Run the comparison into ``out`` (the study in out/study, the result files in out/results)."""
-    configs = configs or configurations()
+    configs = configs or default_configs()
     results = out / "results"
     results.mkdir(parents=True, exist_ok=True)
     folder = out / STUDY_DIR
@@ -196,6 +211,10 @@ def compare(out: Path, scenarios: tuple[str, ...] = DEFAULT_SCENARIOS, configs: 
 
 def _extras(results: Path, folder: Path, outcome: StudyOutcome, configs, problems, scenarios, horizons, theorem,
             progress, start) -> None:
+    skipped = [c.label for c in configs if _closed_loop_only(c)]
+    if skipped:
+        progress(f"{', '.join(skipped)}: closed loops only (seconds per solve), no solve study, scaling or Theorem 1")
+    configs = [c for c in configs if not _closed_loop_only(c)]
     solves: list[dict] = []
     scaling: list[dict] = []
     for name in scenarios:

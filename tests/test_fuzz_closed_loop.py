@@ -2,17 +2,19 @@
 
 Nothing may raise, every step has a status, the applied inputs stay within their bounds
 and the run's files are written. The counts per backend and status are printed (-s).
-MOMPC_FUZZ_CASES sets the number of cases (default 100; `MOMPC_FUZZ_CASES=1000` for a long run).
+MOMPC_FUZZ_CASES sets the number of cases (default 100; bench/test_fuzz.py runs 1000), and
+MOMPC_FUZZ_COUNTS a CSV file that receives the counts (label, status, count).
 """
 
 from __future__ import annotations
 
+import csv
 import math
 import os
 from collections import Counter
 
 import numpy as np
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from bench.closed_loop import run_closed_loop, write_run
@@ -54,7 +56,9 @@ def scenarios(draw):
             "sim": {"duration": 10.0}}
 
 
-@settings(max_examples=CASES, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+# No shrinking: a failing case is reported as drawn, instead of re-running closed loops for minutes.
+@settings(max_examples=CASES, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck),
+          phases=(Phase.explicit, Phase.reuse, Phase.generate))
 @given(spec=scenarios(), which=st.integers(0, len(LABELS) - 1))
 def test_fuzzed_closed_loops(tmp_path_factory, spec, which):
     config = configurations([LABELS[which]])[0]
@@ -77,3 +81,8 @@ def test_fuzzed_closed_loops(tmp_path_factory, spec, which):
 def teardown_module():
     for (label, status), n in sorted(COUNTS.items()):
         print(f"fuzz: {label:<22} {status:<40} {n}")
+    if os.environ.get("MOMPC_FUZZ_COUNTS"):
+        with open(os.environ["MOMPC_FUZZ_COUNTS"], "w", newline="") as f:
+            out = csv.writer(f)
+            out.writerow(["label", "status", "count"])
+            out.writerows([label, status, n] for (label, status), n in sorted(COUNTS.items()))

@@ -11,8 +11,11 @@ reaches the typed readers instead of stopping at the manifest's hashes.
 
 from __future__ import annotations
 
+import csv
 import json
 import os
+import re
+from collections import Counter
 
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
@@ -21,6 +24,7 @@ from bench.cli import main
 from tests.report_fixtures import seal, write_results
 
 CASES = int(os.environ.get("MOMPC_FUZZ_RESULTS", "200"))
+OUTCOMES: Counter = Counter()  # exit 0, or exit 2 with the file the error names
 NASTY = st.one_of(st.none(), st.booleans(), st.integers(-10**18, 10**18), st.floats(allow_nan=True),
                   st.text(max_size=12), st.just("x/../../../../../../tmp/mompc_escape"), st.just("nan"),
                   st.lists(st.integers(), max_size=3), st.dictionaries(st.text(max_size=3), st.integers(), max_size=2))
@@ -82,5 +86,19 @@ def test_malformed_result_files(tmp_path_factory, capsys, hits, reseal):
     assert rc in (0, 2), err
     if rc == 2:
         assert err.startswith("error: ") and len(err.strip().splitlines()) == 1, err
+        named = re.search(r"([\w.-]+\.(?:csv|json|jsonl)): ", err)
+        OUTCOMES[f"exit 2: {named.group(1) if named else 'other'}"] += 1
+    else:
+        OUTCOMES["exit 0"] += 1
     assert set(p for p in base.parent.iterdir()) == before  # nothing beside the case's own folder
     assert not os.path.exists("/tmp/mompc_escape.png") and not os.path.exists("/tmp/mompc_escape")
+
+
+def teardown_module():
+    for outcome, n in sorted(OUTCOMES.items()):
+        print(f"fuzz: report {outcome:<40} {n}")
+    if os.environ.get("MOMPC_FUZZ_COUNTS"):
+        with open(os.environ["MOMPC_FUZZ_COUNTS"], "w", newline="") as f:
+            out = csv.writer(f)
+            out.writerow(["label", "status", "count"])
+            out.writerows(["report", outcome, n] for outcome, n in sorted(OUTCOMES.items()))

@@ -38,3 +38,22 @@ def test_compare_is_a_resumable_study_and_a_reused_out_does_not_mix(tmp_path, ca
     assert sorted(p.name for p in (out / "results" / "runs" / "paper-ws").iterdir()) == ["ipopt"]
     assert "sqp-piqp-rti" not in (out / "README.md").read_text()
     assert not [f for f in out.rglob("*") if f.is_file() and f.stat().st_size == 0]
+
+
+def test_the_default_comparison_includes_the_slow_backends_for_their_stated_steps():
+    """A backend with compare_steps (python-control) is compared by default: that many steps, timed once."""
+    from collections import Counter
+
+    from bench.compare import compare_runs, default_configs
+    from solvers import configurations
+
+    configs = default_configs()
+    slow = [c for c in configs if c.backend.compare_steps]
+    assert slow and all(not c.backend.default for c in slow)
+    assert [c.label for c in configs if not c.backend.compare_steps] == [c.label for c in configurations()]
+    runs = compare_runs(("paper-ws",), configs, steps=None, repeats=3)
+    per_label = Counter(r.label for r in runs)
+    for c in slow:
+        assert per_label[c.label] == 1
+        assert all(r.steps == c.backend.compare_steps for r in runs if r.label == c.label)
+    assert per_label["fatrop"] == 3
