@@ -45,7 +45,7 @@ import numpy as np
 from problems.ocp import OCP, Guess, Scalarization
 from solvers.compiled import per_ocp
 from solvers.registry import Backend, Capabilities, Stat, register
-from solvers.ipopt import IpoptOptions
+from solvers.nlpsol.ipopt import IpoptOptions
 from solvers.result import SolveResult
 
 TIMEOUT_STATUSES = ("Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded")
