@@ -13,6 +13,7 @@ from typing import NoReturn, Sequence
 import numpy as np
 
 from bench.serialize import dumps
+from bench.study.command import prepare_out
 from problems.errors import ScenarioError
 
 
@@ -72,27 +73,11 @@ def _all() -> list[str]:
     return [c.label for c in configurations() if not c.closed_loop_only]
 
 
-def _output_dir(value: str, probe: str) -> Path:
-    """Create the output directory and try its first file up front: a bad --out fails before any work."""
-    if not value.strip():
-        raise ScenarioError("--out", "must name a directory (got an empty path)")
-    out = Path(value)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        with open(out / probe, "a"):
-            pass
-    except FileExistsError:
-        raise ScenarioError("--out", f"{value} exists and is not a directory") from None
-    except OSError as exc:
-        raise ScenarioError("--out", f"cannot write {exc.filename or value}: {exc.strerror}") from None
-    return out
-
-
 def cmd_simulate(args: argparse.Namespace) -> int:
     from bench.closed_loop import run_closed_loop, stderr_progress, write_run
 
     scenario, problem, config, solver = _setup(args)
-    out = _output_dir(args.out, "trajectory.csv")
+    out = prepare_out(args.out, ("trajectory.csv", "summary.json", "path.csv", "run.json", "manifest.json"))
     print(f"simulating {scenario.name}: {scenario.formulation}, {scenario.conventions_name} conventions, "
           f"{scenario.steps} steps with {args.solver}", file=sys.stderr)
     log = run_closed_loop(problem, solver, progress=stderr_progress(scenario.name))
@@ -119,7 +104,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     duration = number("--duration", args.duration, positive=True)
     if duration / PAPER_DT > MAX_STEPS:
         raise ScenarioError("--duration", f"gives {duration / PAPER_DT:.3g} steps; at most {MAX_STEPS}")
-    reproduce(_output_dir(args.out, "claims.csv"), solver_names=tuple(names), duration=duration)
+    reproduce(prepare_out(args.out, ("claims.csv",)), solver_names=tuple(names), duration=duration)
     return 0
 
 
@@ -164,7 +149,7 @@ def cmd_theorem1(args: argparse.Namespace) -> int:
 def cmd_compare(args: argparse.Namespace) -> int:
     """The study of the paper's scenarios (bench/compare.py), its report, and the comparison report."""
     from bench.compare import DEFAULT_SCENARIOS, HORIZONS, REPEATS, compare, default_configs
-    from bench.study.command import finish, prepare_out, workers_arg
+    from bench.study.command import finish, workers_arg
     from problems.scenario import builtin_names
     from problems.validate import integer
     from solvers import available_labels, configurations
@@ -205,7 +190,7 @@ def _report(paths: Sequence[str | Path], out_value: str) -> int:
         results = load_results(paths)
     except ValueError as exc:
         raise ScenarioError("RESULTS", str(exc)) from None
-    out = _output_dir(out_value, "index.html")
+    out = prepare_out(out_value, ("index.html", "README.md"))
     try:
         summary = write_report(results, out)
     except ValueError as exc:  # a result file that names an output outside --out, or malformed past loading
@@ -242,7 +227,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from reports.study import is_study, write_study_report
 
     if len(args.results) == 1 and is_study(args.results[0]):  # a study's store (mompc study, or compare's DIR/study)
-        out = _output_dir(args.out, "index.html")
+        out = prepare_out(args.out, ("index.html", "README.md"))
         try:
             summary = write_study_report(args.results[0], out)
         except ValueError as exc:

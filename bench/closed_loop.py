@@ -246,7 +246,8 @@ def write_run(log: ClosedLoopLog, out_dir: str | FsPath, record: dict | None = N
     summary = log.metrics()
     write_json(out / "summary.json", summary)
     s = log.column("s")
-    s_grid = np.linspace(min(0.0, np.nanmin(s)) - 0.5, np.nanmax(s) + 1.0, 600)
+    s = s[np.isfinite(s)]  # a run ended by a non-finite state has one last row that is not
+    s_grid = np.linspace(min(0.0, s.min(initial=0.0)) - 0.5, s.max(initial=0.0) + 1.0, 600)
     write_csv(out / "path.csv", ("s", "x", "y"),
               ({"s": sv, **dict(zip("xy", map(float, log.problem.path_point(sv))))} for sv in s_grid))
     label = label or (record or {}).get("label") or log.problem.scenario.name

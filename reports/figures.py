@@ -35,6 +35,7 @@ from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.ticker import LogFormatter  # noqa: E402
 
+from reports.outpaths import save_figure  # noqa: E402
 from reports.runs import Run, load_run  # noqa: E402  (re-exported: callers import them from here)
 
 __all__ = ["Run", "load_run", "plot_paths", "plot_surge", "plot_inputs", "plot_value_functions",
@@ -69,12 +70,7 @@ def _col(run: Run, name: str) -> np.ndarray:
 
 
 def _save(fig: Figure, out_png: str | Path) -> None:
-    out = Path(out_png)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        fig.savefig(out, dpi=120, bbox_inches="tight")
-    finally:
-        plt.close(fig)
+    save_figure(fig, out_png, dpi=120, bbox_inches="tight")
 
 
 def _mark_failed(ax: Axes, x: np.ndarray, y: np.ndarray, mask: np.ndarray, label: bool) -> bool:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
+from typing import Any
 
 from reports.read import ResultFileError
 
@@ -52,15 +53,37 @@ class OutDir:
 def write_text(path: str | Path, text: str) -> None:
     """``text`` into ``path`` atomically: a temporary file in the same directory, then a rename,
     so a killed run leaves the old file or the new one, never half of one (the one writer of the project)."""
+    write_bytes(path, text.encode("utf-8"))
+
+
+def write_bytes(path: str | Path, data: bytes) -> None:
+    """``data`` into ``path`` atomically, as :func:`write_text`."""
     import os
     import tempfile
 
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def save_figure(fig: Any, path: str | Path, **savefig: Any) -> Path:
+    """A matplotlib figure as PNG into ``path`` atomically (rendered in memory first), then closed."""
+    import io
+
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buffer = io.BytesIO()
+    try:
+        fig.savefig(buffer, format="png", **savefig)
+    finally:
+        plt.close(fig)
+    write_bytes(path, buffer.getvalue())
+    return path

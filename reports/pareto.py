@@ -17,6 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
+from reports.outpaths import save_figure  # noqa: E402
 from reports.read import PARETO, read_table  # noqa: E402
 
 
@@ -51,8 +52,4 @@ def plot_pareto(csv_path: str | Path, out_png: str | Path) -> Path:
         meta = df.iloc[0]
         fig.suptitle(f"{meta.scenario}, {meta.solver}, N = {meta.horizon}")
     fig.tight_layout()
-    out = Path(out_png)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out_png, dpi=120)

@@ -116,6 +116,9 @@ def load_run(run_dir: str | Path) -> Run:
         raise ResultFileError(run_dir / "trajectory.csv", "rows", "no rows")
     path = read_table(run_dir / "path.csv", PATH)
     summary = read_json(run_dir / "summary.json", SUMMARY)
+    if summary.get("steps") is not None and len(traj) != summary["steps"] + 1:
+        raise ResultFileError(run_dir / "trajectory.csv", "rows", f"{len(traj)}, but summary.json says "
+                              f"{summary['steps']} steps ({summary['steps'] + 1} rows)")
     _check_files(run_dir, manifest, meta)
     label = str(meta.get("label") or run_dir.name)
     return Run(label=label, meta=meta, traj=traj, path=path, summary=summary, source=run_dir)

@@ -43,7 +43,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
-from reports.outpaths import write_text  # noqa: E402
+from reports.outpaths import save_figure, write_text  # noqa: E402
 
 SHIFT_MS = 1.0
 SOLVED_FRACTION = 0.99
@@ -377,8 +377,7 @@ def figure_profiles(runs: pd.DataFrame, path: Path) -> None:
     fig.suptitle(f"Performance profiles (shifted geometric mean per step, shift {SHIFT_MS:g} ms; unsolved: never)",
                  fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 def figure_quality_speed(runs: pd.DataFrame, path: Path) -> None:
@@ -404,8 +403,7 @@ def figure_quality_speed(runs: pd.DataFrame, path: Path) -> None:
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 # -- writing -----------------------------------------------------------------------------------

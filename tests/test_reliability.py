@@ -103,8 +103,8 @@ def test_a_run_directory_is_read_only_with_its_manifest(tmp_path):
     assert len(load_run(tmp_path / "a").traj) == 3
     cases = {
         "killed": (lambda d: (d / "manifest.json").unlink(), r"manifest.json: file: missing"),
-        "edited": (lambda d: (d / "summary.json").write_text('{"steps": 99}'), r"summary.json: sha256: differs"),
-        "mixed": (lambda d: shutil.copy(tmp_path / "b" / "trajectory.csv", d), r"trajectory.csv: sha256: differs"),
+        "edited": (lambda d: (d / "summary.json").write_text('{"steps": 2}'), r"summary.json: sha256: differs"),
+        "mixed": (lambda d: shutil.copy(tmp_path / "b" / "trajectory.csv", d), r"trajectory.csv: rows: 4, but"),
         "unfinished": (lambda d: (d / "manifest.json").write_text(
             json.dumps({**json.loads((d / "manifest.json").read_text()), "complete": False})), r"complete: not true"),
     }

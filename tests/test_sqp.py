@@ -117,7 +117,7 @@ def test_native_and_cvxpy_assembly_solve_the_same_qp(reference, native, modelled
     """
     pb, z0, P, cold, ws, r_ws, r1, lo, r2 = reference("paper-lo")
     solver = make_solver(f"sqp-{native}", {"max_iter": 3, "qp_tol": 1e-10, "objective_bound": bound,
-                                             "cone_switch": 0.0})
+                                             "cone_switch": 0.0, "qp_form": "sparse"})
     solver.capture = []
     if which == "ws":
         solver.solve(pb.ocp, z0, P, ws, cold)

@@ -16,8 +16,9 @@ from pathlib import Path
 from problems.errors import ScenarioError
 
 
-def prepare_out(value: str) -> Path:
-    """Create the output directory and check it can be written, leaving no file behind."""
+def prepare_out(value: str, files: tuple[str, ...] = ()) -> Path:
+    """Create the output directory and check it can be written, leaving no file behind; ``files``
+    (the outputs' names) must not be taken by directories: a bad --out fails before any work."""
     if not value or not value.strip():
         raise ScenarioError("--out", "must name a directory (got an empty path)")
     out = Path(value)
@@ -26,6 +27,9 @@ def prepare_out(value: str) -> Path:
         fd, probe = tempfile.mkstemp(dir=out, prefix=".probe.")
         os.close(fd)
         os.unlink(probe)
+        for name in files:
+            if (out / name).is_dir():
+                raise IsADirectoryError(21, "Is a directory", str(out / name))
     except FileExistsError:
         raise ScenarioError("--out", f"{value} exists and is not a directory") from None
     except OSError as exc:

@@ -26,7 +26,11 @@ elastic step moves the iterate only (its multipliers are the penalty's). Termina
 scaled like IPOPT's (tol, default 1e-8). Mode "rti": one Gauss-Newton QP from the guess (the
 shifted previous solution), full step.
 
-Modules: model (the CasADi model and its evaluation), convexify (the QP's Hessian blocks),
+The subproblem is solved as it is (sparse) or condensed onto the input steps (qp_form; dense, N·nu
+variables, solvers/sqp/qp/condensed.py), which pays at short horizons.
+
+Modules: model (the CasADi model and its evaluation), convexify (the QP's Hessian blocks; riccati: its
+recursion as one compiled call),
 globalization (line searches, trial points), kkt (the termination residual), loop (one
 solve's iteration), solver (the backend object), qp (the subproblem and its solvers).
 This module holds the backend records.
@@ -64,6 +68,10 @@ class SQPOptions(Options):
     qp_tol: float = option(0.0, lambda k, v: number(k, v, nonneg=True), "0: tol/10 within [1e-10, 1e-9]")
     jit: bool = option(False, flag, "compile the derivative functions to C (cached on disk)")
     qp_max_iter: int = option(200, lambda k, v: integer(k, v, 1, 100_000), "QP iteration limit")
+    qp_form: str = option("auto", lambda k, v: choice(k, v, ("auto", "sparse", "condensed")),
+                          "the QP as it is (sparse) or in the input steps alone (condensed: dense, N·nu "
+                          "variables; Clarabel and PIQP); auto: condensed up to N = 12 (measured crossover: "
+                          "solvers/sqp/solver.py, CONDENSE_MAX_N)")
 
 
 STATS = {

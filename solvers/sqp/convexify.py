@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 from scipy.linalg.lapack import dposv as _dposv
 
@@ -115,7 +117,7 @@ def active_curvature(H: np.ndarray, HN: np.ndarray, q: np.ndarray, active: np.nd
 
 def exact_qp_hessian(ev: Evaluation, b: np.ndarray, q: np.ndarray, nu: np.ndarray, cones: tuple, how: str,
                      floor: float, mirror: bool = False, active: np.ndarray | None = None,
-                     centre: np.ndarray | None = None) -> tuple:
+                     centre: np.ndarray | None = None, riccati: Callable | None = None) -> tuple:
     """Positive semidefinite blocks for the exact Hessian of the Lagrangian (see riccati_convexify).
 
     With a cone, the cone itself carries ν · 2 J_rᵀ W J_r of the bounded objective: the blocks
@@ -129,8 +131,10 @@ def exact_qp_hessian(ev: Evaluation, b: np.ndarray, q: np.ndarray, nu: np.ndarra
     recursion still fails), which leaves the QP's solution unchanged while they stay active.
     Returns (H, H_N, q, P or None, modified, ρ_j per entry of d (0 where none)): with the QP's
     solution d, λ_b + ρ_j (d_j − c_j) are the unmodified QP's bound multipliers.
+    ``riccati``: riccati_convexify without projection, compiled (solvers/sqp/riccati.py).
     """
     N, nv = ev.H.shape[0], ev.H.shape[1]
+    recursion = riccati or riccati_convexify
     candidates = []
     if cones:
         gn = sum(2.0 * v * np.einsum("kri,krj->kij", Jw, Jw) for v, Jw in zip(nu, ev.cone_J))
@@ -146,7 +150,7 @@ def exact_qp_hessian(ev: Evaluation, b: np.ndarray, q: np.ndarray, nu: np.ndarra
     for i, (H0, HN0) in enumerate([] if mirror else candidates):
         for rho in rhos:
             H, HN, qa = active_curvature(H0, HN0, q, active, centre, rho) if rho else (H0, HN0, q)
-            out = riccati_convexify(H, HN, ev.A, ev.B, b, floor)
+            out = recursion(H, HN, ev.A, ev.B, b, floor)
             if out is not None:
                 Ht, HtN, dq, Ps = out
                 qt = qa.copy()
@@ -162,7 +166,7 @@ def exact_qp_hessian(ev: Evaluation, b: np.ndarray, q: np.ndarray, nu: np.ndarra
         scale = max(1.0, float(np.max(np.abs(np.diagonal(H, axis1=1, axis2=2)))))
         eye_v, eye_x = np.eye(nv), np.eye(HN.shape[0])
         for shift in SHIFTS:
-            out = riccati_convexify(H + shift * scale * eye_v, HN + shift * scale * eye_x, ev.A, ev.B, b, floor)
+            out = recursion(H + shift * scale * eye_v, HN + shift * scale * eye_x, ev.A, ev.B, b, floor)
             if out is not None:
                 Ht, HtN, dq, Ps = out
                 qt = qm.copy()

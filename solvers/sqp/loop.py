@@ -146,7 +146,8 @@ class Iteration:
         if self.exact:
             active, centre = self._active_bounds(lb, ub)
             H, HN, qt, Ps, n_mod, pen = exact_qp_hessian(ev, b, self.q, self.nu, self.cones if self.use_cone else (),
-                                                         o.convexify, o.min_eig, mirror, active, centre)
+                                                         o.convexify, o.min_eig, mirror, active, centre,
+                                                         model.riccati)
             self.active_pen = (pen, centre)
         else:
             H, HN, qt, Ps, n_mod = ev.H, ev.HN, self.q, None, 0

@@ -4,8 +4,9 @@ Variables w = (z_0, u_0, …, z_N) as in the IPOPT backend. One call gives, per 
 F_k, A_k = ∂F/∂z, B_k = ∂F/∂u, J_i,k, ∇J_i,k and (with the Hessian) the block of
 Σ (c_i + ν_i) ∇²J_i − λᵀ∇²F (exact) or its Gauss-Newton part Σ σ_i 2 J_rᵀ W J_r, and for
 each cone-bounded objective W^{1/2} r and W^{1/2} J_r (the Gauss-Newton model of J_j).
-The model holds dimensions, bounds and compiled functions, never the OCP itself: it is
-cached per OCP (solvers.compiled.per_ocp).
+The model holds dimensions, bounds and compiled functions (the Riccati recursion of the
+convexification among them, solvers/sqp/riccati.py), never the OCP itself: it is cached per OCP
+(solvers.compiled.per_ocp).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 
 from problems.ocp import OCP
 from solvers.compiled import Compiled
+from solvers.sqp.riccati import riccati_for
 
 
 def _flat(M: ca.SX) -> ca.SX:
@@ -96,13 +98,13 @@ def _horizon(ocp: OCP, name: str, stage: ca.Function, term: ca.Function, jit: bo
     return Compiled(name, [Z, U, P, Lam, se, sg], [ca.horzcat(*cols), term(Z[:, N], P[:, N], se, sg)], jit=jit)
 
 
-def _values_function(ocp: OCP) -> Compiled:
+def _values_function(ocp: OCP, jit: bool) -> Compiled:
     """(Z, U, P) → (J, F (nx × N)): what a trial point of the line search needs."""
     N, nx, nu, npar = ocp.N, ocp.nx, ocp.nu, ocp.np_stage
     Z, U, P = ca.SX.sym("Z", nx, N + 1), ca.SX.sym("U", nu, N), ca.SX.sym("P", npar, N + 1)
     J = ca.vertcat(*ocp.objective_expressions(Z, U, P))
     F = ca.horzcat(*[ocp.dynamics(Z[:, k], U[:, k]) for k in range(N)])
-    return Compiled("sqp_values", [Z, U, P], [J, F])
+    return Compiled("sqp_values", [Z, U, P], [J, F], jit=jit)
 
 
 @dataclass(frozen=True)
@@ -145,7 +147,8 @@ class Model:
         term_full, term_first = _terminal_functions(ocp, cones, exact)
         self._full = _horizon(ocp, "sqp_full", stage_full, term_full, jit)
         self._first = _horizon(ocp, "sqp_first", stage_first, term_first, jit)
-        self._values = _values_function(ocp)
+        self._values = _values_function(ocp, jit)
+        self.riccati = riccati_for(N, nx, nu, jit) if exact else None
         self.nr = [(ocp.objectives[j].stage_weight.shape[1], len(ocp.objectives[j].terminal_weight)) for j in cones]
 
     def _bounds(self, ocp: OCP) -> tuple[np.ndarray, np.ndarray]:

@@ -13,10 +13,18 @@ from solvers.compiled import per_ocp
 from solvers.result import SolveResult
 from solvers.sqp.loop import Iteration
 from solvers.sqp.model import Model, SolveData
-from solvers.sqp.qp import CONE_KINDS, QP_KINDS, QPStructure, make_qp
+from solvers.sqp.qp import CONDENSED_KINDS, CONE_KINDS, QP_KINDS, QPStructure, make_qp
 
 if TYPE_CHECKING:
     from solvers.sqp import SQPOptions
+
+
+# qp_form "auto": the condensed QP up to this horizon. Measured per QP (paper-ws, one SQP iterate, both
+# forms alternated in one process): at N = 10 the condensed QP takes 0.1-0.6 of the sparse one's time with
+# PIQP and 0.6-0.9 with Clarabel; at N = 15 about even with PIQP (1.07), 0.67 with Clarabel; at N = 20 and
+# beyond it is slower (Clarabel 1.6-13x), and its O(N²) products, large enough for multithreaded BLAS,
+# stall on a busy machine.
+CONDENSE_MAX_N = 12
 
 
 class SQPSolver:
@@ -30,6 +38,8 @@ class SQPSolver:
         self.options = options
         if options.objective_bound == "cone" and qp not in CONE_KINDS:
             raise ScenarioError("solver.objective_bound", f"{qp} takes no second-order cone: use 'linear'")
+        if options.qp_form == "condensed" and qp not in CONDENSED_KINDS:
+            raise ScenarioError("solver.qp_form", f"{qp} has no condensed form (only {', '.join(CONDENSED_KINDS)})")
         hess = options.hessian
         if hess == "auto":
             hess = "gauss-newton" if options.mode == "rti" else "exact"
@@ -49,17 +59,25 @@ class SQPSolver:
         exact, jit = self.exact, self.options.jit
         return per_ocp(ocp, ("sqp-model", cones, exact, jit), lambda: Model(ocp, cones, exact, jit))
 
+    def _form(self, N: int) -> str:
+        form = self.options.qp_form
+        if form == "auto":
+            form = "condensed" if self.qp_kind in CONDENSED_KINDS and N <= CONDENSE_MAX_N else "sparse"
+        return form
+
     def _qp(self, ocp: OCP, model: Model, with_cones: bool, n_linear: int):
         """The QP solver for the model's cones (or none) and n_linear linearised bounds."""
         cone_sizes = tuple(model.nr) if with_cones else ()
+        form = self._form(model.N)
 
         def build():
             s = QPStructure(model.N, model.nx, model.nu, tuple(np.nonzero(np.isfinite(model.lbw))[0]),
-                            tuple(np.nonzero(np.isfinite(model.ubw))[0]), cone_sizes, n_linear)
+                            tuple(np.nonzero(np.isfinite(model.ubw))[0]), cone_sizes, n_linear,
+                            tuple(np.nonzero(np.isfinite(model.lbw) & (model.lbw == model.ubw))[0]))
             tol = self.options.qp_tol or max(1e-10, min(1e-9, 0.1 * self.options.tol))
-            return make_qp(self.qp_kind, s, tol, self.options.qp_max_iter)
+            return make_qp(self.qp_kind, s, tol, self.options.qp_max_iter, form)
 
-        return per_ocp(ocp, ("sqp-qp", self._owner, model.cones if with_cones else (), n_linear), build)
+        return per_ocp(ocp, ("sqp-qp", self._owner, model.cones if with_cones else (), n_linear, form), build)
 
     # -- solve --------------------------------------------------------------------------
     def solve(self, ocp: OCP, x0: np.ndarray, P: np.ndarray, scal: Scalarization, guess: Guess) -> SolveResult:

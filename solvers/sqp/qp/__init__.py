@@ -11,7 +11,8 @@ with H block-diagonal by stage. Every multiplier is that of L = f + yᵀ(…) + 
 the sign convention of the SolveResult. The sparsity pattern is fixed by the problem's
 dimensions and its finite bounds (pattern.py): each solver is set up once and then only
 receives new values (scattered into the fixed CSC order with precomputed permutations).
-One adapter per solver: clarabel.py, piqp.py, cvxpy.py.
+One adapter per solver: clarabel.py, piqp.py, cvxpy.py; condensed.py eliminates the states
+first (a dense QP in the input steps, PIQP's dense interface or Clarabel).
 
 An adapter keeps state between solves (Clarabel keeps the equilibration of its first data,
 cvxpy's OSQP warm-starts), so its answers depend on what it solved before: a backend
@@ -21,19 +22,26 @@ keeps its own adapters.
 from __future__ import annotations
 
 from solvers.sqp.qp.clarabel import ClarabelQP
+from solvers.sqp.qp.condensed import CondensedClarabelQP, CondensedPiqpQP
 from solvers.sqp.qp.cvxpy import CvxpyQP
 from solvers.sqp.qp.pattern import QPData, QPSolution, QPStructure
 from solvers.sqp.qp.piqp import PiqpQP
 
-__all__ = ["CONE_KINDS", "QP_KINDS", "ClarabelQP", "CvxpyQP", "PiqpQP", "QPData", "QPSolution", "QPStructure",
+__all__ = ["CONDENSED_KINDS", "CONE_KINDS", "QP_KINDS", "ClarabelQP", "CondensedClarabelQP", "CondensedPiqpQP",
+           "CvxpyQP", "PiqpQP", "QPData", "QPSolution", "QPStructure",
            "make_qp"]
 
 QP_KINDS = ("clarabel", "piqp", "cvxpy-clarabel", "cvxpy-piqp", "cvxpy-osqp")
 CONE_KINDS = ("clarabel", "cvxpy-clarabel")  # QP solvers that take a second-order cone
+CONDENSED_KINDS = ("clarabel", "piqp")  # QP solvers with a condensed form
 
 
-def make_qp(kind: str, s: QPStructure, tol: float, max_iter: int):
-    """The QP solver object for a backend name ("clarabel", "piqp", "cvxpy-<solver>")."""
+def make_qp(kind: str, s: QPStructure, tol: float, max_iter: int, form: str = "sparse"):
+    """The QP solver object for a backend name ("clarabel", "piqp", "cvxpy-<solver>") and form (sparse, condensed)."""
+    if form == "condensed":
+        if kind not in CONDENSED_KINDS:
+            raise ValueError(f"no condensed form for {kind!r}")
+        return CondensedClarabelQP(s, tol, max_iter) if kind == "clarabel" else CondensedPiqpQP(s, tol, max_iter)
     if kind == "clarabel":
         return ClarabelQP(s, tol, max_iter)
     if kind == "piqp":

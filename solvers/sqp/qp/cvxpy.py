@@ -62,12 +62,17 @@ class CvxpyQP:
             self.retries.append({**_cvxpy_settings(solver, tol, max_iter, True), "warm_start": False})
 
     def _objective_bounds(self, d, blocks: list) -> list:
-        """The cones ‖r + J_r d‖ ≤ t and the linear rows gᵀ d ≤ h, with their parameters."""
+        """The cones ‖r + J_r d‖ ≤ t and the linear rows gᵀ d ≤ h, with their parameters.
+
+        Each cone as ‖(r + J_r d)/t‖ ≤ 1 (parameters r/t, J_r/t), scaled as clarabel.py scales it: with t
+        a parameter, Clarabel failed through cvxpy on a cone subproblem the native adapter solves (paper-lo
+        stage 2 from the stage-1 optimum, the second iteration).
+        """
         cp, s = self._cp, self.s
         cons = []
         self.cone = []
         for nr, nrN in s.cone_sizes:
-            r, t = cp.Parameter(s.N * nr + nrN), cp.Parameter(nonneg=True)
+            r, t = cp.Parameter(s.N * nr + nrN), 1.0
             J = [cp.Parameter((nr, s.nv)) for _ in range(s.N)] + [cp.Parameter((nrN, s.nx))]
             v = r + cp.hstack([Jk @ x for Jk, x in zip(J, blocks)])
             con = cp.SOC(t, v)
@@ -95,10 +100,10 @@ class CvxpyQP:
         if self._lb_con is not None:
             self.lb.value = data.lb[list(s.finite_lb)]
         for (r, J, t, _), rv, Jv, JNv, tv in zip(self.cone, data.cone_r, data.cone_J, data.cone_JN, data.cone_t):
-            r.value, t.value = rv, tv
+            r.value = rv / tv
             for k in range(s.N):
-                J[k].value = Jv[k]
-            J[s.N].value = JNv
+                J[k].value = Jv[k] / tv
+            J[s.N].value = JNv / tv
         for i, (g, h, _) in enumerate(self.lin):
             g.value, h.value = data.lin_g[i], data.lin_h[i]
 
@@ -129,7 +134,7 @@ class CvxpyQP:
             lam_b[list(s.finite_ub)] += self._ub_con.dual_value
         if self._lb_con is not None:
             lam_b[list(s.finite_lb)] -= self._lb_con.dual_value
-        nus = [float(np.atleast_1d(con.dual_value[0])[0]) / (2.0 * t)
+        nus = [float(np.atleast_1d(con.dual_value[0])[0]) / (2.0 * t * t)
                for (_, _, _, con), t in zip(self.cone, data.cone_t)]
         nus += [float(con.dual_value) for _, _, con in self.lin]
         iters = self.problem.solver_stats.num_iters

@@ -25,6 +25,7 @@ class QPStructure:
     finite_ub: tuple[int, ...]
     cone_sizes: tuple[tuple[int, int], ...] = ()  # (nr stage, nr terminal) per cone-bounded objective
     n_linear: int = 0  # linearised objective bounds
+    fixed: tuple[int, ...] = ()  # indices of d whose bounds are equal (a terminal set z_N = z̄): rows of the condensed QP
 
     @property
     def nv(self) -> int:

@@ -1,0 +1,322 @@
+"""The subproblem condensed onto the input steps: the states eliminated by the dynamics rows.
+
+With d_{z_0} = b_0 and d_{z_{k+1}} = A_k d_{z_k} + B_k d_{u_k} + b_{k+1}, every step is affine in
+the input steps δu = (d_{u_0}, …, d_{u_{N−1}}) (N·nu variables): d = T δu + t, T = ∂d/∂δu
+(identity on the input rows, the state sensitivities S_k on the state rows). The QP in δu,
+
+    min  ½ δuᵀ (Tᵀ H T) δu + (Tᵀ(q + H t))ᵀ δu
+    s.t. lb_u ≤ δu ≤ ub_u                                       (input bounds: box)
+         lb_z − t_z ≤ S δu ≤ ub_z − t_z                          (finite state bounds: dense rows;
+                                                                 equality rows where lb_z = ub_z)
+         ‖W^{1/2}(r + J_r t) + W^{1/2} J_r T δu‖² ≤ δ   or   gᵀ T δu ≤ h − gᵀ t
+
+is dense, solved by PIQP's dense interface or by Clarabel with dense CSC blocks. Its solution
+gives d = T δu + t, the bound and objective-bound multipliers of its rows, and the equality
+multipliers y of the sparse QP from the stationarity of its state rows, backwards from N:
+y_N = −ρ_{z_N}, y_k = A_kᵀ y_{k+1} − ρ_{z_k}, with ρ the gradient of the rest of the Lagrangian.
+Building T costs O(N²·nx·nu) and the dense factorisation O((N·nu)³): a win for short horizons
+(solvers/sqp/solver.py, CONDENSE_MAX_N). A condensed QP that fails other than as infeasible is
+solved again in the sparse form (_Fallback). QPSolution.time_s includes the condensing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from solvers.sqp.qp.clarabel import RETRY, _settings
+from solvers.sqp.qp.pattern import Pattern, QPData, QPSolution, QPStructure, Timer, dense_block
+
+
+class Condensing:
+    """The map d = T δu + t of one subproblem and the dense data of the condensed QP (module docstring).
+
+    T and t are kept together as T_a = [T t], the map of (δu, 1): one product gives Tᵀ H T, Tᵀ H t
+    and d. T_a's input rows are constant and set once; each condense writes its state rows.
+    """
+
+    def __init__(self, s: QPStructure) -> None:
+        self.s = s
+        N, nx, nu, nv = s.N, s.nx, s.nu, s.nv
+        self.nU = nU = N * nu
+        self.iz = (np.arange(N + 1)[:, None] * nv + np.arange(nx)).ravel()
+        self.iu = (np.arange(N)[:, None] * nv + nx + np.arange(nu)).ravel()
+        lb, ub = np.zeros(s.n, bool), np.zeros(s.n, bool)
+        lb[list(s.finite_lb)], ub[list(s.finite_ub)] = True, True
+        self.lb_u, self.ub_u = lb[self.iu], ub[self.iu]
+        # State rows with a finite bound (z_0 has none: its step is b_0): first the fixed ones (equal
+        # bounds, equality rows of the condensed QP), then the others (inequality rows).
+        fixed = np.zeros(s.n, bool)
+        fixed[list(s.fixed)] = True
+        rows = np.nonzero((lb | ub)[self.iz])[0]
+        rows = rows[rows >= nx]
+        self.n_fixed = int(np.sum(fixed[self.iz][rows]))
+        self.rows = np.concatenate([rows[fixed[self.iz][rows]], rows[~fixed[self.iz][rows]]])
+        self._Ta = np.zeros((N, nv, nU + 1))
+        k, i = np.meshgrid(np.arange(N), np.arange(nu), indexing="ij")
+        self._Ta[k, nx + i, k * nu + i] = 1.0
+        self._Sa = np.zeros((N + 1, nx, nU + 1))  # [S_k t_z,k]: ∂d_{z_k}/∂(δu, 1)
+        self._Ea = np.zeros((N, nx, nU + 1))  # [B_k at column block k, b_{k+1}]
+        self._cols = (np.arange(N)[:, None] * nu + np.arange(nu)).ravel()
+
+    def condense(self, data: QPData) -> dict:
+        """Dense data of the condensed QP and the map T_a back to d (valid until the next condense)."""
+        s, nU = self.s, self.nU
+        N, nx, nu, nv = s.N, s.nx, s.nu, s.nv
+        Sa, Ea, Ta = self._Sa, self._Ea, self._Ta
+        b = data.b.reshape(N + 1, nx)
+        Ea[np.arange(N)[:, None], :, self._cols.reshape(N, nu)] = data.B.transpose(0, 2, 1)
+        Ea[:, :, nU] = b[1:]
+        Sa[0, :, nU] = b[0]
+        for k in range(N):
+            np.matmul(data.A[k], Sa[k], out=Sa[k + 1])
+            Sa[k + 1] += Ea[k]
+        Ta[:, :nx] = Sa[:N]
+        Tf = Ta.reshape(N * nv, nU + 1)
+        Ha = Tf.T @ (data.H @ Ta).reshape(N * nv, nU + 1) + Sa[N].T @ (data.HN @ Sa[N])
+        qa = Tf.T @ data.q[: N * nv] + Sa[N].T @ data.q[N * nv :]
+        Sz = Sa.reshape((N + 1) * nx, nU + 1)[self.rows]
+        # Only the upper triangle of Tᵀ H T is read (by both solvers): no symmetrisation.
+        out = {"H": Ha[:nU, :nU], "q": qa[:nU] + Ha[:nU, nU],
+               "xl": data.lb[self.iu], "xu": data.ub[self.iu],
+               "G": Sz[:, :nU], "gl": data.lb[self.iz][self.rows] - Sz[:, nU],
+               "gu": data.ub[self.iz][self.rows] - Sz[:, nU]}
+        if data.lin_g is not None and len(data.lin_g):
+            g = data.lin_g
+            ga = g[:, : N * nv] @ Tf + g[:, N * nv :] @ Sa[N]
+            out["lin_G"], out["lin_h"] = ga[:, :nU], data.lin_h - ga[:, nU]
+        cones = []
+        for r, J, JN in zip(data.cone_r, data.cone_J, data.cone_JN):
+            Ja = np.concatenate([(J @ Ta).reshape(-1, nU + 1), JN @ Sa[N]])
+            cones.append((r + Ja[:, nU], Ja[:, :nU]))
+        out["cones"] = cones
+        return out
+
+    def expand(self, data: QPData, c: dict, du: np.ndarray, lam_u: np.ndarray, lam_rows: np.ndarray,
+               nu: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(d, y, λ_b) of the sparse QP from the condensed solution (module docstring).
+
+        ``lam_u``: the input-bound multipliers, ``lam_rows`` the state-bound ones (> 0 at the upper
+        bound), ``nu`` the objective-bound multipliers (cones first, then linear rows).
+        """
+        s = self.s
+        N, nx, nv = s.N, s.nx, s.nv
+        x = np.append(du, 1.0)
+        v, vN = self._Ta @ x, self._Sa[N] @ x
+        d = np.concatenate([v.ravel(), vN])
+        lam_b = np.zeros(s.n)
+        lam_b[self.iu] = lam_u
+        lam_b[self.iz[self.rows]] = lam_rows
+        rho = data.q + lam_b + np.concatenate([(data.H @ v[:, :, None]).ravel(), data.HN @ vN])
+        for n_j, r, J, JN in zip(nu, data.cone_r, data.cone_J, data.cone_JN):
+            nr = J.shape[1]
+            e = r + np.concatenate([(J @ v[:, :, None]).ravel(), JN @ vN])
+            rho[: N * nv] += 2.0 * n_j * (e[: N * nr].reshape(N, 1, nr) @ J).ravel()
+            rho[N * nv :] += 2.0 * n_j * JN.T @ e[N * nr :]
+        if data.lin_g is not None and len(data.lin_g):
+            rho += nu[len(data.cone_r) :] @ data.lin_g
+        rz = rho[self.iz].reshape(N + 1, nx)
+        y = np.empty((N + 1, nx))
+        y[N] = -rz[N]
+        for k in range(N - 1, -1, -1):
+            y[k] = y[k + 1] @ data.A[k] - rz[k]
+        return d, y.ravel(), lam_b
+
+
+class _Fallback:
+    """The sparse adapter of the same QP, built on first use: the retry of a condensed QP that failed.
+
+    T_a grows with the products of the A_k: along unstable dynamics Tᵀ H T is much worse conditioned
+    than the sparse KKT system (measured: PIQP's dense solve at its iteration limit on a cold
+    authors-lo-section5 LO stage 1, which the sparse solve takes).
+    """
+
+    def _sparse_retry(self, data: QPData, sol: QPSolution) -> QPSolution:
+        if sol.success or "INFEASIBLE" in sol.status.upper():
+            return sol
+        if self._sparse is None:
+            self._sparse = self._make_sparse()
+        retry = self._sparse.solve(data)
+        retry.time_s += sol.time_s
+        return retry
+
+
+class CondensedPiqpQP(_Fallback):
+    """The condensed subproblem through PIQP's dense interface (linearised objective bounds only)."""
+
+    def __init__(self, s: QPStructure, tol: float, max_iter: int) -> None:
+        import piqp
+
+        if s.cone_sizes:
+            raise ValueError("PIQP takes no cones: linearise the objective bounds")
+        self.s, self._piqp, self.tol, self.max_iter = s, piqp, tol, max_iter
+        self.cond = Condensing(s)
+        self._solver = self._sparse = None
+
+    def _make_sparse(self):
+        from solvers.sqp.qp.piqp import PiqpQP
+
+        return PiqpQP(self.s, self.tol, self.max_iter)
+
+    def solve(self, data: QPData) -> QPSolution:
+        s, clock = self.s, Timer()
+        c = self.cond.condense(data)
+        nf = self.cond.n_fixed
+        G, gl, gu = c["G"][nf:], c["gl"][nf:], c["gu"][nf:]
+        if s.n_linear:
+            G = np.vstack([G, c["lin_G"]])
+            gl = np.concatenate([gl, np.full(s.n_linear, -np.inf)])
+            gu = np.concatenate([gu, c["lin_h"]])
+        args = dict(P=np.asfortranarray(c["H"]), c=c["q"], x_l=c["xl"], x_u=c["xu"])
+        if nf:
+            args.update(A=np.asfortranarray(c["G"][:nf]), b=c["gl"][:nf])
+        if len(gl):
+            args.update(G=np.asfortranarray(G), h_l=gl, h_u=gu)
+        if self._solver is None:
+            solver = self._piqp.DenseSolver()
+            st = solver.settings
+            st.verbose = False
+            st.eps_abs = st.eps_rel = self.tol
+            st.eps_duality_gap_abs = st.eps_duality_gap_rel = self.tol
+            st.max_iter = self.max_iter
+            solver.setup(args["P"], args["c"], args.get("A"), args.get("b"), args.get("G"), args.get("h_l"),
+                         args.get("h_u"), args["x_l"], args["x_u"])
+            self._solver = solver
+        else:
+            self._solver.update(**args)
+        status = self._solver.solve()
+        r = self._solver.result
+        ok = status == self._piqp.PIQP_SOLVED
+        zg = np.asarray(r.z_u) - np.asarray(r.z_l) if len(gl) else np.zeros(0)
+        nrow = len(self.cond.rows) - nf
+        lam_rows = np.concatenate([np.asarray(r.y) if nf else np.zeros(0), zg[:nrow]])
+        du = np.array(r.x)
+        d, y, lam_b = self.cond.expand(data, c, du, np.asarray(r.z_bu) - np.asarray(r.z_bl), lam_rows, zg[nrow:])
+        sol = QPSolution(str(status).removeprefix("Status."), ok, d, y, lam_b, zg[nrow:].copy(),
+                         int(r.info.iter), clock())
+        return self._sparse_retry(data, sol)
+
+
+class CondensedClarabelQP(_Fallback):
+    """The condensed subproblem through Clarabel, its dense rows as CSC blocks with every entry kept.
+
+    Rows of A x + s = b: the fixed states (zero cone), input upper and lower bounds (±I), state upper
+    and lower bounds (±S), the cones [0; −J_c/t] (scaled to unit radius as in clarabel.py), the linear rows.
+    """
+
+    def __init__(self, s: QPStructure, tol: float, max_iter: int) -> None:
+        import clarabel
+
+        self.s, self._clarabel, self.tol, self.max_iter = s, clarabel, tol, max_iter
+        self.cond = cond = Condensing(s)
+        nU = cond.nU
+        self._ub, self._lb = np.nonzero(cond.ub_u)[0], np.nonzero(cond.lb_u)[0]
+        nf = cond.n_fixed
+        r, cc = dense_block(0, 0, nf, nU)
+        rows, cols = [r], [cc]
+        m = nf
+        for idx in (self._ub, self._lb):
+            rows.append(m + np.arange(len(idx)))
+            cols.append(idx)
+            m += len(idx)
+        # The state rows of each finite side (Clarabel takes no infinite right-hand side).
+        lbz, ubz = np.zeros(s.n, bool), np.zeros(s.n, bool)
+        lbz[list(s.finite_lb)], ubz[list(s.finite_ub)] = True, True
+        self._zu = nf + np.nonzero(ubz[cond.iz][cond.rows[nf:]])[0]
+        self._zl = nf + np.nonzero(lbz[cond.iz][cond.rows[nf:]])[0]
+        for idx in (self._zu, self._zl):
+            r, cc = dense_block(m, 0, len(idx), nU)
+            rows.append(r)
+            cols.append(cc)
+            m += len(idx)
+        self.n_ineq = m - nf
+        self._cone_rows = []
+        for nr, nrN in s.cone_sizes:
+            size = s.N * nr + nrN
+            r, cc = dense_block(m + 1, 0, size, nU)
+            rows.append(r)
+            cols.append(cc)
+            self._cone_rows.append(m)
+            m += 1 + size
+        self._lin_row = m
+        if s.n_linear:
+            r, cc = dense_block(m, 0, s.n_linear, nU)
+            rows.append(r)
+            cols.append(cc)
+            m += s.n_linear
+        self.m = m
+        self._A = Pattern(np.concatenate(rows), np.concatenate(cols), (m, nU))
+        iu, ju = np.triu_indices(nU)
+        self._P = Pattern(iu, ju, (nU, nU))
+        self._pidx = (iu * nU + ju)[self._P.perm]
+        self.cones = [clarabel.ZeroConeT(nf)] if nf else []
+        self.cones += [clarabel.NonnegativeConeT(self.n_ineq)] if self.n_ineq else []
+        self.cones += [clarabel.SecondOrderConeT(1 + s.N * nr + nrN) for nr, nrN in s.cone_sizes]
+        if s.n_linear:
+            self.cones.append(clarabel.NonnegativeConeT(s.n_linear))
+        self.settings = _settings(clarabel, s, tol, max_iter)
+        self._solver = self._robust = self._sparse = None
+        self._solved_once = False
+
+    def _make_sparse(self):
+        from solvers.sqp.qp.clarabel import ClarabelQP
+
+        return ClarabelQP(self.s, self.tol, self.max_iter)
+
+    def _values(self, c: dict, data: QPData) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        s = self.s
+        nf = self.cond.n_fixed
+        parts = [c["G"][:nf].ravel(), np.ones(len(self._ub)), -np.ones(len(self._lb)), c["G"][self._zu].ravel(),
+                 -c["G"][self._zl].ravel()]
+        bparts = [c["gl"][:nf], c["xu"][self._ub], -c["xl"][self._lb], c["gu"][self._zu], -c["gl"][self._zl]]
+        for (rc, Jc), t in zip(c["cones"], data.cone_t):
+            parts.append(-Jc.ravel() / t)
+            bparts += [[1.0], rc / t]
+        if s.n_linear:
+            parts.append(c["lin_G"].ravel())
+            bparts.append(c["lin_h"])
+        return c["H"].ravel()[self._pidx], c["q"], np.concatenate(parts)[self._A.perm], np.concatenate(bparts)
+
+    def _run(self, which: str, settings, P, q, A, b):
+        solver = getattr(self, which)
+        if solver is None:
+            Pm = sp.csc_matrix((P, self._P.indices, self._P.indptr), shape=self._P.shape)
+            Am = sp.csc_matrix((A, self._A.indices, self._A.indptr), shape=self._A.shape)
+            solver = self._clarabel.DefaultSolver(Pm, q, Am, b, self.cones, settings)
+            setattr(self, which, solver)
+        else:
+            solver.update(P=P, q=q, A=A, b=b)
+        return solver.solve()
+
+    def solve(self, data: QPData) -> QPSolution:
+        s, clock = self.s, Timer()
+        c = self.cond.condense(data)
+        P, q, A, b = self._values(c, data)
+        r = self._run("_solver", self.settings, P, q, A, b)
+        status = str(r.status)
+        if status != "Solved" and self._solved_once:  # stale equilibration: see ClarabelQP.solve
+            self._solver = None
+            r = self._run("_solver", self.settings, P, q, A, b)
+            status = str(r.status)
+        self._solved_once = True
+        if status in RETRY and not s.cone_sizes:
+            r = self._run("_robust", _settings(self._clarabel, s, self.tol, self.max_iter, accurate=False), P, q, A, b)
+            status = str(r.status)
+        du, z = np.array(r.x), np.array(r.z)
+        lam_u = np.zeros(self.cond.nU)
+        nf = self.cond.n_fixed
+        o = nf
+        lam_u[self._ub] += z[o : o + len(self._ub)]
+        o += len(self._ub)
+        lam_u[self._lb] -= z[o : o + len(self._lb)]
+        o += len(self._lb)
+        lam_rows = np.zeros(len(self.cond.rows))
+        lam_rows[:nf] = z[:nf]
+        lam_rows[self._zu] += z[o : o + len(self._zu)]
+        o += len(self._zu)
+        lam_rows[self._zl] -= z[o : o + len(self._zl)]
+        nus = [z[row] / (2.0 * t * t) for row, t in zip(self._cone_rows, data.cone_t)]
+        nus = np.array(nus + list(z[self._lin_row : self._lin_row + s.n_linear]))
+        d, y, lam_b = self.cond.expand(data, c, du, lam_u, lam_rows, nus)
+        ok = status in ("Solved", "AlmostSolved")
+        return self._sparse_retry(data, QPSolution(status, ok, d, y, lam_b, nus, int(r.iterations), clock()))
