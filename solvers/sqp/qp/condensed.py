@@ -22,10 +22,10 @@ solved again in the sparse form (_Fallback). QPSolution.time_s includes the cond
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
 
-from solvers.sqp.qp.clarabel import RETRY, _settings
+from solvers.sqp.qp.clarabel import RETRY, ClarabelQP, _settings
 from solvers.sqp.qp.pattern import Pattern, QPData, QPSolution, QPStructure, Timer, dense_block
+from solvers.sqp.qp.piqp import configure
 
 
 class Condensing:
@@ -173,12 +173,7 @@ class CondensedPiqpQP(_Fallback):
         if len(gl):
             args.update(G=np.asfortranarray(G), h_l=gl, h_u=gu)
         if self._solver is None:
-            solver = self._piqp.DenseSolver()
-            st = solver.settings
-            st.verbose = False
-            st.eps_abs = st.eps_rel = self.tol
-            st.eps_duality_gap_abs = st.eps_duality_gap_rel = self.tol
-            st.max_iter = self.max_iter
+            solver = configure(self._piqp.DenseSolver(), self.tol, self.max_iter)
             solver.setup(args["P"], args["c"], args.get("A"), args.get("b"), args.get("G"), args.get("h_l"),
                          args.get("h_u"), args["x_l"], args["x_u"])
             self._solver = solver
@@ -277,16 +272,7 @@ class CondensedClarabelQP(_Fallback):
             bparts.append(c["lin_h"])
         return c["H"].ravel()[self._pidx], c["q"], np.concatenate(parts)[self._A.perm], np.concatenate(bparts)
 
-    def _run(self, which: str, settings, P, q, A, b):
-        solver = getattr(self, which)
-        if solver is None:
-            Pm = sp.csc_matrix((P, self._P.indices, self._P.indptr), shape=self._P.shape)
-            Am = sp.csc_matrix((A, self._A.indices, self._A.indptr), shape=self._A.shape)
-            solver = self._clarabel.DefaultSolver(Pm, q, Am, b, self.cones, settings)
-            setattr(self, which, solver)
-        else:
-            solver.update(P=P, q=q, A=A, b=b)
-        return solver.solve()
+    _run = ClarabelQP._run
 
     def solve(self, data: QPData) -> QPSolution:
         s, clock = self.s, Timer()

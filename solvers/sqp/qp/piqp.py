@@ -15,6 +15,16 @@ from solvers.sqp.qp.pattern import (
 )
 
 
+def configure(solver, tol: float, max_iter: int):
+    """PIQP's settings for the SQP's subproblems (sparse or dense solver): quiet, tol on every residual."""
+    st = solver.settings
+    st.verbose = False
+    st.eps_abs = st.eps_rel = tol
+    st.eps_duality_gap_abs = st.eps_duality_gap_rel = tol
+    st.max_iter = max_iter
+    return solver
+
+
 class PiqpQP:
     """PIQP's sparse API: A x = b, h_l ≤ G x ≤ h_u, x_l ≤ x ≤ x_u; no cones (objective bounds linearised)."""
 
@@ -35,12 +45,7 @@ class PiqpQP:
 
     def _setup(self, data: QPData, Pv: np.ndarray, Av: np.ndarray) -> None:
         s = self.s
-        solver = self._piqp.SparseSolver()
-        st = solver.settings
-        st.verbose = False
-        st.eps_abs = st.eps_rel = self.tol
-        st.eps_duality_gap_abs = st.eps_duality_gap_rel = self.tol
-        st.max_iter = self.max_iter
+        solver = configure(self._piqp.SparseSolver(), self.tol, self.max_iter)
         self._Pm = sp.csc_matrix((Pv, self._P.indices, self._P.indptr), shape=self._P.shape)
         self._Am = sp.csc_matrix((Av, self._A.indices, self._A.indptr), shape=self._A.shape)
         G = None
