@@ -274,7 +274,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_reproduce)
     p = sub.add_parser("compare", help="every available backend on the paper's scenarios, then the report")
     p.add_argument("--out", required=True, help="output directory (results/ and the report)")
-    p.add_argument("--solvers", help="comma-separated backends (default: every available one)")
+    p.add_argument("--solvers", help="comma-separated configuration labels (default: every available default one, "
+                                     "and the slow ones for their compare_steps)")
     p.add_argument("--scenarios", help="comma-separated built-in scenario names (default: paper-ws,paper-lo)")
     p.add_argument("--steps", type=int, help="closed-loop steps per run (default: the scenario's duration)")
     p.add_argument("--no-scaling", action="store_true", help="skip the horizon-scaling study")
