@@ -253,3 +253,45 @@ def test_records():
         backend("acados-rti").options(cost="EXTERNAL")  # Gauss-Newton has no EXTERNAL cost
     with pytest.raises(ScenarioError, match="solver.qp_solver"):
         backend("acados-sqp").options(qp_solver="OSQP")
+
+
+@pytest.mark.parametrize("name", ["paper-ws", "authors-lo-section5"])
+def test_cold_solves_at_horizon_40_match_ipopt(installed, name):
+    """Cold WS solves at N = 40 from the nominal start: IPOPT's objective to 1e-6, at acados' own KKT residuals.
+
+    CONVEXIFY's exact-Hessian QPs break down there (HPIPM: NaN) and the Gauss-Newton fallback solves;
+    the terminal set ξ̃_N = 0 of authors-lo-section5 needs the condensed QP (qp_solver AUTO). At N = 10
+    that scenario's first QP is infeasible (the linearisation at the nominal start cannot reach
+    ξ̃_N = 0 within the input bounds), which no setting of acados' SQP changes.
+    """
+    pb = problem_for(name, horizon=40)
+    z0, P, cold = pb.start()
+    ws = Scalarization((0.5, 0.5))
+    r = make_solver("ipopt", TIGHT).solve(pb.ocp, z0, P, ws, cold)
+    assert r.success, r.status
+    s = make_solver("acados-sqp").solve(pb.ocp, z0, P, ws, cold)
+    assert s.success, s.status
+    assert abs(s.objective - r.objective) <= 1e-6 * abs(r.objective), (s.objective, r.objective)
+    tol = backend("acados-sqp").options().tol
+    assert max(s.stats[k] for k in ("res_stat", "res_eq", "res_ineq", "res_comp")) <= tol
+    lbN, ubN = pb.ocp.terminal_bounds
+    fixed = (lbN == ubN) & np.isfinite(lbN)
+    assert fixed.any() == (name == "authors-lo-section5")
+    np.testing.assert_allclose(s.Z[-1, fixed], lbN[fixed], atol=1e-8)
+    assert _rel(s.U, r.U) <= 1e-3
+    # Without the fallback the exact Hessian fails in a QP (the reason it exists): no success is claimed.
+    alone = make_solver("acados-sqp", {"fallback": "NONE"}).solve(pb.ocp, z0, P, ws, cold)
+    assert s.stats["acados_fallback"] == float(not alone.success)
+    assert alone.success or alone.status in ("qp_failure", "nan_detected", "min_step"), alone.status
+
+
+def test_lo_closed_loop_matches_ipopt_through_stage_2_failures(installed):
+    """paper-lo, 45 steps: LO stage 2's exact-Hessian QPs fail on several steps (HPIPM: NaN after a short step);
+    the PROJECT_REDUC_HESS fallback solves them, and the closed loop follows IPOPT's."""
+    pb = problem_for("paper-lo")
+    ref = run_closed_loop(pb, make_solver("ipopt"), steps=45).table()
+    sqp = run_closed_loop(pb, make_solver("acados-sqp"), steps=45).table()
+    assert sqp["success"].iloc[:-1].astype(bool).all(), sqp["status"].value_counts()
+    assert np.nansum(sqp["stat_acados_fallback"]) >= 1  # the failures this covers still occur
+    distance = float(np.max(np.hypot(sqp["x"] - ref["x"], sqp["y"] - ref["y"])))
+    assert distance <= 1e-5, distance

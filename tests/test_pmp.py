@@ -9,6 +9,7 @@ from problems.errors import ScenarioError
 from problems.ocp import Guess, Scalarization
 from solvers import make_solver
 from solvers.pmp import Theta
+from solvers.pmp.cgmres import continuation
 from tests.helpers import problem_for
 
 TIGHT = {"tol": 1e-10}
@@ -114,7 +115,9 @@ def test_cgmres_update_with_a_full_krylov_space_is_the_newton_step(ws):
     U = newton.U.T.copy()
     U[:3] *= 0.9  # off the solution, inside the bounds
     F, Jac, _ = fun.newton(U, theta, 1e-4)
-    U_new, *_, residual = fun.update(U, theta, np.zeros(U.size), np.ones(U.size), 1e-4, 1.0, 1e-6)
+    update = continuation(ocp, ocp.N * ocp.nu, False)(U, z0, P.T, theta.c, np.zeros(U.size), np.ones(U.size),
+                                                         1e-4, 1.0, 1e-6)
+    U_new = update.U
     lo, hi = (g.ravel(order="F") for g in fun.gaps(U))
     step = np.clip(np.linalg.solve(Jac, -F.ravel(order="F")), -0.995 * lo, 0.995 * hi)
     du = (U_new - U).ravel(order="F")
@@ -140,7 +143,7 @@ def test_lo_multiplier_agrees_with_ipopt_up_to_the_barrier_bias():
 
 
 @pytest.mark.parametrize("options,key", [
-    ({"gama": 1.0}, "solver.gama"), ({"gamma": -1.0}, "solver.gamma"), ({"krylov_dim": 0}, "solver.krylov_dim"),
+    ({"gama": 1.0}, "solver.gama"), ({"gamma": -1.0}, "solver.gamma"), ({"krylov_dim": -1}, "solver.krylov_dim"),
     ({"zeta_dt": 2.0}, "solver.zeta_dt"), ({"jit": "yes"}, "solver.jit"), ({"fd_step": "small"}, "solver.fd_step"),
 ])
 def test_bad_options_name_the_key(options, key):

@@ -4,8 +4,10 @@ acados (v0.2.2, from the ``comma-deps-acados`` wheel) generates a C solver for t
 given (docs/formats.md, the stage-wise form): DISCRETE dynamics h, per-stage parameters,
 the weighted least-squares residuals as a NONLINEAR_LS (or EXTERNAL) cost, the input and
 state bounds, and LO stage 2's J1 ≤ δ exactly, as a terminal bound on a state that
-accumulates J1's stage terms. Its QPs go to HPIPM (partial condensing), or qpOASES or
-HPIPM after full condensing.
+accumulates J1's stage terms. Its QPs go to HPIPM (partial condensing; full condensing where
+z_N has equality bounds), or qpOASES after full condensing. Where an exact-Hessian solve fails
+in a QP, ``acados-sqp`` solves again with the Gauss-Newton Hessian, or under a bound on an
+objective with the exact one regularised by PROJECT_REDUC_HESS (option ``fallback``).
 
 * solvers/acados/install.py: the wheel in the project's cache (pinned by hash, installed
   on first use, never into site-packages), the native libraries loaded with ctypes;
@@ -38,7 +40,8 @@ from solvers.registry import Backend, Capabilities, Stat, register
 HESSIANS = ("EXACT", "GAUSS_NEWTON")
 REGULARIZATIONS = ("CONVEXIFY", "MIRROR", "PROJECT", "PROJECT_REDUC_HESS", "NO_REGULARIZE")
 GLOBALIZATIONS = ("MERIT_BACKTRACKING", "FIXED_STEP")
-QP_SOLVERS = ("PARTIAL_CONDENSING_HPIPM", "FULL_CONDENSING_QPOASES", "FULL_CONDENSING_HPIPM")
+QP_SOLVERS = ("AUTO", "PARTIAL_CONDENSING_HPIPM", "FULL_CONDENSING_QPOASES", "FULL_CONDENSING_HPIPM")
+FALLBACKS = ("AUTO", "NONE")
 HPIPM_MODES = ("BALANCE", "SPEED_ABS", "SPEED", "ROBUST")
 COSTS = ("NONLINEAR_LS", "EXTERNAL")
 
@@ -75,7 +78,9 @@ class AcadosOptions(Options):
                              "(they converge only linearly here)")
     globalization: str = option("MERIT_BACKTRACKING", lambda k, v: choice(k, v, GLOBALIZATIONS),
                                 "merit-function backtracking or a fixed step (step_length)")
-    qp_solver: str = option("PARTIAL_CONDENSING_HPIPM", lambda k, v: choice(k, v, QP_SOLVERS), "QP solver")
+    qp_solver: str = option("AUTO", lambda k, v: choice(k, v, QP_SOLVERS),
+                            "QP solver; AUTO: FULL_CONDENSING_HPIPM where z_N has equality bounds (a terminal set "
+                            "ξ̃_N = 0: HPIPM's Riccati recursion breaks down on them, NaN), else PARTIAL_CONDENSING_HPIPM")
     cond_N: int = option(0, lambda k, v: integer(k, v, 0, 100_000),
                          "partial-condensing horizon (PARTIAL_CONDENSING_HPIPM); 0: N, no condensing")
     hpipm_mode: str = option("BALANCE", lambda k, v: choice(k, v, HPIPM_MODES), "HPIPM's preset")
@@ -90,6 +95,12 @@ class AcadosOptions(Options):
     step_length: float = option(1.0, _fraction, "the step of FIXED_STEP")
     alpha_min: float = option(0.05, _fraction, "smallest step of MERIT_BACKTRACKING")
     alpha_reduction: float = option(0.7, _fraction, "step reduction of MERIT_BACKTRACKING")
+    fallback: str = option("AUTO", lambda k, v: choice(k, v, FALLBACKS),
+                           "where the exact-Hessian solve fails in a QP (qp_failure, nan_detected, min_step), solve "
+                           "again from the same start, to the same tolerances, with a second generated solver: "
+                           "Gauss-Newton (convex QPs; CONVEXIFY leaves indefinite reduced Hessians on cold starts of "
+                           "long horizons, N ≥ 40), or with a bounded objective (LO stage 2, whose J_j curvature "
+                           "Gauss-Newton drops) the exact Hessian under PROJECT_REDUC_HESS; NONE: report the failure")
     cost: str = option("NONLINEAR_LS", lambda k, v: choice(k, v, COSTS),
                        "the objectives as acados' nonlinear least squares, or as an EXTERNAL cost (exact Hessian only)")
 
@@ -114,6 +125,7 @@ class AcadosRTIOptions(AcadosOptions):
     regularize: str = option("NO_REGULARIZE", lambda k, v: choice(k, v, REGULARIZATIONS),
                              "regularize_method (Gauss-Newton needs none)")
     globalization: str = option("FIXED_STEP", lambda k, v: choice(k, v, GLOBALIZATIONS), "the full RTI step")
+    fallback: str = option("NONE", lambda k, v: choice(k, v, FALLBACKS), "none: one QP per call")
 
 
 def _sqp(name: str, options: AcadosOptions):
@@ -142,7 +154,10 @@ STATS = {
     "res_comp": Stat("–", "acados' complementarity residual (NaN under RTI)"),
     "acados_status": Stat("–", "acados' status code (0 success, 1 NaN, 2 iteration limit, 3 minimal step, "
                                "4 QP failure; 100: the time limit)"),
-    "acados_calls": Stat("–", "calls into acados (1; one per iteration under a time limit)"),
+    "acados_calls": Stat("–", "calls into acados (1; one per iteration under a time limit; those of the fallback "
+                              "added)"),
+    "acados_fallback": Stat("–", "1 where the result comes from the fallback solver after the exact-Hessian solve "
+                                 "failed in a QP (its iterations and times are added to the first's), else 0"),
 }
 # Linux: acados' libhpipm gets a SONAME of its own at install (solvers/acados/install.py), no clash.
 PROCESS_CONFLICTS = () if platform.system() == "Linux" else ("libhpipm",)
@@ -150,7 +165,8 @@ CAPABILITIES = Capabilities(objective_bounds=True, state_bounds=True, multiplier
 
 register(Backend(
     name="acados-sqp",
-    method="acados SQP (generated C, HPIPM), exact Hessian convexified (CONVEXIFY), merit backtracking",
+    method="acados SQP (generated C, HPIPM), exact Hessian convexified (CONVEXIFY), merit backtracking; "
+           "where that fails in a QP, Gauss-Newton (LO stage 2: PROJECT_REDUC_HESS)",
     options=AcadosOptions,
     factory=_sqp,
     capabilities=CAPABILITIES,

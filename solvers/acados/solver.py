@@ -6,6 +6,19 @@ process (:class:`_Native`, kept by ``per_ocp``). Its buffers are bound to the C 
 (solvers/acados/shim.py); a solve writes x̂, the stage parameters, the starting point, its
 multipliers and δ into them, makes one call, and reads the solution back from them.
 
+Fallback (``acados-sqp``, option ``fallback``): where the exact-Hessian solve ends with a QP
+that HPIPM could not solve (qp_failure, nan_detected, min_step), the same start goes to a second
+generated solver with the Gauss-Newton Hessian. Measured cause, cold WS starts of paper-ws and
+authors-ws at N = 40 and 80: after two or three SQP iterations CONVEXIFY's regularised QP
+still has an indefinite reduced Hessian, and HPIPM's factorisation returns NaN (status 3) under
+partial and full condensing, in every HPIPM mode, with Levenberg-Marquardt terms, and qpOASES
+reports a failed initialisation; PROJECT_REDUC_HESS solves N = 40 but not paper-ws at N = 80.
+Gauss-Newton's QPs are convex and solve; the iteration converges linearly, to the same KKT
+point (acados' stationarity residual is that of the exact Lagrangian). Not with a bounded
+objective (LO stage 2): there J_j lives only in the accumulator's dynamics, whose curvature
+ν ∇²J_j Gauss-Newton drops (it ran into max_iter on each LO stage-2 QP failure of the paper-lo
+closed loop); those go to the exact Hessian under PROJECT_REDUC_HESS, which solves them.
+
 Scaling (exact changes of variables, undone on the way out): the model's input is u / D
 (D: the largest bound of each input, solvers/acados/build.py), and acados minimises σ f
 with σ = ``objective_scale`` (by default AUTO_SCALE / the largest weight): acados'
@@ -49,6 +62,21 @@ COMPILED = ("hessian", "regularize", "globalization", "qp_solver", "cond_N", "hp
             "qp_max_iter", "qp_warm_start", "qp_tol", "levenberg_marquardt", "step_length",
             "alpha_min", "alpha_reduction", "cost", "scale_inputs")
 INF = 1e10
+RETRY = (1, 3, 4)  # nan_detected, min_step, qp_failure: the exact Hessian's QPs broke down, Gauss-Newton's may not
+
+
+def resolve_qp_solver(ocp: OCP, compiled: dict) -> dict:
+    """``compiled`` with qp_solver AUTO resolved for this OCP (see AcadosOptions.qp_solver).
+
+    Equality bounds on z_N (ξ̃_N = 0, the terminal set of Section V) make the terminal cost-to-go
+    of HPIPM's Riccati recursion unbounded as its interior point converges: it returns NaN within
+    the first QP even with a Gauss-Newton Hessian, while the condensed dense QP solves.
+    """
+    if compiled["qp_solver"] != "AUTO":
+        return compiled
+    lbN, ubN = ocp.terminal_bounds
+    equal = bool(np.any((lbN == ubN) & np.isfinite(lbN)))
+    return {**compiled, "qp_solver": "FULL_CONDENSING_HPIPM" if equal else "PARTIAL_CONDENSING_HPIPM"}
 
 
 @dataclass
@@ -256,22 +284,33 @@ class AcadosSolver:
         self._compiled = {k: self.options[k] for k in COMPILED}
         self._compiled["mode"] = mode
         self._key = ("acados", mode, tuple(sorted(self._compiled.items())))
+        # The fallback solvers (option fallback): without and with a bounded objective; None where there is none.
+        self._fallbacks: list[tuple[tuple, dict] | None] = [None, None]
+        if mode == "sqp" and self.options["fallback"] == "AUTO" and self.options["hessian"] == "EXACT":
+            if self.options["cost"] == "NONLINEAR_LS":
+                self._fallbacks[0] = self._variant(hessian="GAUSS_NEWTON", regularize="NO_REGULARIZE")
+            if self.options["regularize"] != "PROJECT_REDUC_HESS":
+                self._fallbacks[1] = self._variant(regularize="PROJECT_REDUC_HESS")
+
+    def _variant(self, **changes: str) -> tuple[tuple, dict]:
+        compiled = {**self._compiled, **changes}
+        return ("acados", self.mode, tuple(sorted(compiled.items()))), compiled
 
     # -- construction ---------------------------------------------------------------
-    def _entry(self, ocp: OCP, bounded: tuple[int, ...]) -> tuple[_Entry, float | None]:
-        entry = per_ocp(ocp, (self._key, bounded), _Entry)
+    def _entry(self, ocp: OCP, bounded: tuple[int, ...], key: tuple, compiled: dict) -> tuple[_Entry, float | None]:
+        entry = per_ocp(ocp, (key, bounded), _Entry)
         if entry.native is not None:
             return entry, None
         started = time.perf_counter()
-        entry.native = self._load(ocp, bounded)
+        entry.native = self._load(ocp, bounded, compiled)
         if not isinstance(entry.native, _Failed):
             entry.terms = per_ocp(ocp, "acados-terms", lambda: _Terms(ocp))
         return entry, time.perf_counter() - started  # build_s: reported by the first solve only
 
-    def _load(self, ocp: OCP, bounded: tuple[int, ...]) -> _Native | _Failed:
+    def _load(self, ocp: OCP, bounded: tuple[int, ...], compiled: dict) -> _Native | _Failed:
         try:
             install.load()
-            library, spec, _ = build.solver_library(ocp, bounded, self._compiled)
+            library, spec, _ = build.solver_library(ocp, bounded, resolve_qp_solver(ocp, compiled))
             return _Native(library, spec, ocp, self.mode, bool(self.options["verbose"]))
         except install.AcadosUnavailable as exc:
             return _Failed(f"unavailable: {exc}")
@@ -281,14 +320,33 @@ class AcadosSolver:
     # -- solve ----------------------------------------------------------------------
     def solve(self, ocp: OCP, x0: np.ndarray, P: np.ndarray, scal: Scalarization, guess: Guess) -> SolveResult:
         bounded = tuple(j for j, _ in scal.bounds)
-        entry, build_s = self._entry(ocp, bounded)
+        entry, build_s = self._entry(ocp, bounded, self._key, self._compiled)
         started = time.perf_counter()
         n = entry.native
         if isinstance(n, _Failed):
             return SolveResult.failure(self.name, ocp, guess, n.status)
-        t = entry.terms
-        nx, N, nb = n.nx, n.N, n.nb
         sigma = self.objective_scale or n.auto_scale  # acados minimises σ f
+        code = self._run(n, entry.terms, x0, P, scal, guess, sigma, bounded, self.time_limit)
+        spent = None
+        fallback = self._fallbacks[bool(bounded)]
+        if code in RETRY and fallback is not None:
+            left = self.time_limit - (time.perf_counter() - started) if self.time_limit > 0 else 0.0
+            if self.time_limit <= 0 or left > 0:
+                second, second_build = self._entry(ocp, bounded, *fallback)
+                if not isinstance(second.native, _Failed):
+                    spent = n.stats.copy()
+                    entry, n = second, second.native
+                    sigma = self.objective_scale or n.auto_scale
+                    code = self._run(n, entry.terms, x0, P, scal, guess, sigma, bounded, left)
+                    if second_build is not None:  # like the first build, not part of the solve's time
+                        build_s = (build_s or 0.0) + second_build
+                        started += second_build
+        return self._result(n, entry.terms, P, scal, sigma, code, spent, started, build_s)
+
+    def _run(self, n: _Native, t: _Terms, x0: np.ndarray, P: np.ndarray, scal: Scalarization, guess: Guess,
+             sigma: float, bounded: tuple[int, ...], time_limit: float) -> int:
+        """Write the start into n's buffers and make the one call: acados' status (−1: acceptable)."""
+        nx, N, nb = n.nx, n.N, n.nb
         n.x0[:nx] = x0
         par = n.par
         par[:, : n.np_stage] = P
@@ -334,10 +392,18 @@ class AcadosSolver:
             lam[n.lo] = np.maximum(-m, 0.0)
         else:
             n.pi[:] = 0.0
-        code = n.run(n.handle, n.buffers, self.time_limit, self.max_iter, self.tol)
+        code = n.run(n.handle, n.buffers, time_limit, self.max_iter, self.tol)
         if code == 2 and self.mode == "sqp" and max(s[7], s[8], s[9], s[10]) <= self.acceptable_tol:
             code = -1  # the iteration limit, at residuals within acceptable_tol: a success
-        # Read back.
+        return code
+
+    def _result(self, n: _Native, t: _Terms, P: np.ndarray, scal: Scalarization, sigma: float, code: int,
+                spent: np.ndarray | None, started: float, build_s: float | None) -> SolveResult:
+        """The solution in n's buffers, mapped back; ``spent``: the statistics of the failed exact-Hessian solve
+        before a fallback (its iterations, times and calls are added), None without one."""
+        nx, N, nb = n.nx, n.N, n.nb
+        x, lam = n.x, n.lam
+        s = n.stats if spent is None else n.stats + spent
         t.Z[:] = x[:, :nx]
         np.multiply(n.u, n.D, out=t.U)
         t.P[:] = P
@@ -359,9 +425,9 @@ class AcadosSolver:
         solver_s = float(s[2])
         stats = {
             "solver_s": solver_s, "lin_s": float(s[3]), "qp_s": float(s[4]), "qp_solver_s": float(s[5]),
-            "reg_s": float(s[6]), "overhead_s": elapsed - solver_s, "res_stat": float(s[7]),
-            "res_eq": float(s[8]), "res_ineq": float(s[9]), "res_comp": float(s[10]),
-            "acados_status": float(code), "acados_calls": float(s[12]),
+            "reg_s": float(s[6]), "overhead_s": elapsed - solver_s, "res_stat": float(n.stats[7]),
+            "res_eq": float(n.stats[8]), "res_ineq": float(n.stats[9]), "res_comp": float(n.stats[10]),
+            "acados_status": float(code), "acados_calls": float(s[12]), "acados_fallback": float(spent is not None),
         }
         if build_s is not None:
             stats["build_s"] = build_s

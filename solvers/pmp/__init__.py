@@ -21,15 +21,18 @@ affects the cost).
 
 Methods (``PMPSolver(name, options, method=...)``; backends pmp-newton, pmp-cgmres):
 
-* ``newton``: Newton on the N·nu equations H_ω(U) = 0, exact Jacobian by AD, equilibrated
-  by its diagonal, with a shift σ·|diag| (σ ≥ 0 the smallest that makes it positive definite)
-  when it is not, the fraction-to-boundary
-  rule (U stays strictly inside the bounds) and an Armijo backtracking line search on Φ.
-  From a cold start (a guess without costates) the barrier weight is decreased
-  geometrically, ``gamma_init``, ``gamma_init``·``gamma_factor``, … down to γ; a warm
-  start solves at γ directly. Converged: |H_ω| ≤ ``tol``·max(1, ‖∇f‖∞) (scaled with the
-  level) plus the barrier term's rounding error, or a Newton step below 1e-12 relative, or
-  a predicted decrease of Φ below 1e3·eps·|Φ|. (At an active bound the curvature γ/gap² is
+* ``newton``: Newton on the N·nu equations H_ω(U) = 0. The step solves (∇²Φ) d = −H_ω in O(N)
+  by a Riccati recursion over the stages (solvers.pmp.riccati: the multiple-shooting KKT
+  system linearised along the forward-simulated trajectory, the Hamiltonian's exact stage
+  Hessians; the Gauss-Newton ones where a pivot is not positive definite), one compiled call
+  per iteration (``jit``). The line search follows the curve u_k(α) = ū_k + α k̃_k + K_k (z_k − z̄_k)
+  along the nonlinear dynamics, K_k the recursion's feedback gains and k̃ chosen so that it
+  leaves U along d, shortened by the fraction-to-boundary rule (U stays strictly inside the
+  bounds), with Armijo backtracking on Φ. From a cold start (a guess without costates) the
+  barrier weight is decreased geometrically, ``gamma_init``, ``gamma_init``·``gamma_factor``, …
+  down to γ; a warm start solves at γ directly. Converged: |H_ω| ≤ ``tol``·max(1, ‖∇f‖∞) (scaled
+  with the level) plus the barrier term's rounding error, or a Newton step below 1e-12 relative,
+  or a predicted decrease of Φ below 1e3·eps·|Φ|. (At an active bound the curvature γ/gap² is
   ~1e10 and the Jacobian's condition ~1e13, so ‖H_ω‖∞ stalls at 1e-3 … 1 while U is
   accurate to ~1e-11: stats["stationarity"] is dominated by those components.)
 * ``cgmres``: Ohtsuka's continuation/GMRES, one update per closed-loop step. The residual
@@ -46,7 +49,8 @@ Methods (``PMPSolver(name, options, method=...)``; backends pmp-newton, pmp-cgmr
   fraction-to-boundary rule. Parameters (options): ``zeta_dt`` = ζΔt (dimensionless,
   0 < ζΔt ≤ 1; default 1: the update is an inexact Newton step on the current data; the
   solver does not know Δt), ``fd_step`` = h (default 1e-6, the length of the perturbation
-  in U), ``krylov_dim`` = k (default 15 GMRES iterations, fixed; with k = N·nu the update
+  in U), ``krylov_dim`` = k (GMRES iterations, fixed per problem; default 0: ⌈N·nu/8⌉ kept in
+  [15, 20], the rule measured in solvers.pmp.cgmres.krylov_dimension; with k = N·nu the update
   is Newton's step). The whole update (k + 2 sweeps, GMRES, the outputs) is one CasADi
   function compiled to C (``jit``, default true, when a compiler is at hand; the library is
   cached on disk by the function's hash, solvers.compiled), see solvers.pmp.cgmres. The solver keeps F_{t−1} and the preconditioner between calls, per OCP.
@@ -77,7 +81,7 @@ lower); lam_z = 0. stats: "stationarity" = ‖H_ω‖∞ at the returned U (γ a
 "gamma", and for C/GMRES "gmres_iterations" (k) and "gmres_residual" (‖b − F_U ΔU‖ reached).
 
 Modules: bounds (the input bounds and the barrier's terms), functions (the compiled sweeps),
-newton (Newton and the barrier homotopy), augmented (the AL loop), cgmres (the update),
+riccati (the structured Newton step), newton (Newton and the barrier homotopy), augmented (the AL loop), cgmres (the update),
 solver (the backend object). This module holds the backend records.
 """
 
@@ -119,8 +123,10 @@ class PMPOptions(Options):
     gamma_factor: float = option(0.1, _below_one, "barrier level decrease, in (0, 1)")
     zeta_dt: float = option(1.0, _unit_interval, "C/GMRES: ζΔt, in (0, 1]")
     fd_step: float = option(1e-6, lambda k, v: number(k, v, positive=True), "C/GMRES: difference step h")
-    krylov_dim: int = option(15, lambda k, v: integer(k, v, 1, 1000), "C/GMRES: Krylov dimension")
-    jit: bool = option(True, flag, "C/GMRES: compile the update to C (the virtual machine without a compiler)")
+    krylov_dim: int = option(0, lambda k, v: integer(k, v, 0, 1000),
+                             "C/GMRES: Krylov dimension; 0: ⌈N·nu/8⌉ kept in [15, 20] (solvers.pmp.cgmres.krylov_dimension)")
+    jit: bool = option(True, flag, "compile Newton's stage blocks and Riccati recursion, and C/GMRES's update, to C "
+                                   "(the virtual machine without a compiler)")
     al_rho: float = option(1e-2, lambda k, v: number(k, v, positive=True), "initial AL penalty ρ (×10 on slow progress)")
     al_tol: float = option(1e-9, tolerance, "AL stopping tolerance on the objective bounds")
     al_max_outer: int = option(100, lambda k, v: integer(k, v, 1, 100_000), "AL outer iterations")
@@ -130,7 +136,8 @@ _PMP_CAPABILITIES = Capabilities(objective_bounds=True, state_bounds=False, mult
 _BARRIER = "solves the log-barrier approximation (17) with γ = 1e-4: objective O(γ) above the exact problem's"
 STATS = {"stationarity": Stat("-", "‖H_ω‖∞ at the returned U (γ as solved)"), "gamma": Stat("-", "barrier weight γ")}
 register(Backend(
-    name="pmp-newton", method="barrier PMP (17): exact discrete adjoint, Newton on H_ω = 0 with a line search",
+    name="pmp-newton", method="barrier PMP (17): exact discrete adjoint, Newton on H_ω = 0 by a Riccati recursion, "
+                              "line search along the feedback rollout",
     options=PMPOptions, factory=lambda name, options: PMPSolver(name, options, "newton"),
     capabilities=_PMP_CAPABILITIES, agreement_tol=1e-3, approximate=_BARRIER, stats=STATS,
 ))
@@ -140,6 +147,6 @@ register(Backend(
     capabilities=_PMP_CAPABILITIES, agreement_tol=1e-3,
     approximate=_BARRIER + "; one continuation update per step, not converged (a step whose ‖H_ω‖∞ exceeds 1e-2 "
                            "of the gradient scale is reported as a failure, 'continuation drift')",
-    stats={**STATS, "gmres_iterations": Stat("-", "Krylov dimension used (fixed)"),
+    stats={**STATS, "gmres_iterations": Stat("-", "Krylov dimension used (fixed per problem: the option, or its default rule)"),
            "gmres_residual": Stat("-", "‖b − F_U ΔU‖ GMRES reached")},
 ))

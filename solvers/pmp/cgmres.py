@@ -1,109 +1,83 @@
-"""One C/GMRES continuation update (Ohtsuka) as a single compiled CasADi function.
+"""C/GMRES (Ohtsuka): one continuation update per closed-loop step, one compiled call.
 
-Given the shifted previous solution u (vec U), the data θ = (x̂, vec P, c), the previous
-residual F_{t−1} and the kept model curvature D, the update solves by GMRES(k)
-
-    F_U(u) Δu = −F(u) + (1 − ζΔt) shift(F_{t−1})
-
-with F = F_model − γ ∇(b1 + b2): the barrier part of F_U is diagonal and applied exactly,
-the model part by forward differences (F_model(u + h w) − F_model(u))/h on unit-norm w.
-Right preconditioning by M = max(|D|, floor) + γ (1/(u − lb)² + 1/(ub − u)²) (a diagonal).
-Arnoldi with classical Gram-Schmidt applied twice, the small least-squares problem by
-Givens rotations, a fixed number k of iterations (a breakdown leaves zero columns, which
-change nothing). Each component of Δu is then shortened by the fraction-to-boundary rule,
-and the full residual, states, costates and objectives are evaluated at the new u, all in
-the same call: Python does no per-iteration work. The backend compiles it to C once
-(solvers.compiled.Compiled with jit, cached on disk by the function's hash).
+The update (the sweeps, the forward-difference products, all k GMRES iterations, the Givens
+least-squares solve, the fraction-to-boundary rule and the evaluation at the new inputs) is
+one CasADi function, built in solvers.pmp.cgmres_step from the OCP contract and compiled to C
+with ``jit`` (the library is cached on disk by the function's hash, solvers.compiled). Python
+copies the inputs into its buffers, calls it once and reads the outputs back: a step costs
+k + 2 sweeps and nothing per iteration.
 """
 
 from __future__ import annotations
 
-from typing import Callable
+from dataclasses import dataclass
 
-import casadi as ca
 import numpy as np
 
-TINY = 1e-300
-BIG = 1e300
+from problems.ocp import OCP
+from solvers.compiled import Compiled, per_ocp
+from solvers.pmp.bounds import FRACTION_TO_BOUNDARY
+from solvers.pmp import cgmres_step
+from solvers.pmp.cgmres_step import OUTPUTS
 
 
-def _arnoldi(jvp: Callable[[ca.MX], ca.MX], b: ca.MX, k: int) -> tuple[list, list, ca.MX]:
-    """(V, H, β): k Arnoldi steps from b, classical Gram-Schmidt applied twice; H[i][j] (k+1 × k)."""
-    beta = ca.norm_2(b)
-    V = [b / ca.fmax(beta, TINY)]
-    H = [[0] * k for _ in range(k + 1)]
-    for j in range(k):
-        w = jvp(V[j])
-        Vm = ca.horzcat(*V)
-        c1 = ca.mtimes(Vm.T, w)
-        w = w - ca.mtimes(Vm, c1)
-        c2 = ca.mtimes(Vm.T, w)
-        w = w - ca.mtimes(Vm, c2)
-        col = c1 + c2
-        for i in range(j + 1):
-            H[i][j] = col[i]
-        H[j + 1][j] = ca.norm_2(w)
-        V.append(w / ca.fmax(H[j + 1][j], TINY))
-    return V, H, beta
+@dataclass(frozen=True)
+class Update:
+    """The outcome of one update, at the new inputs U⁺ (U, F, Z, Λ, lam_u as (rows, stages))."""
+
+    U: np.ndarray  # (nu, N)
+    F: np.ndarray  # (nu, N): H_ω (17e) at U
+    Phi: float  # the barrier objective Φ
+    Z: np.ndarray  # (nx, N+1)
+    Lam: np.ndarray  # (nx, N+1): the costates λ_0 … λ_N
+    J: np.ndarray  # (n_obj,)
+    gmres_residual: float  # ‖b − F_U ΔU‖ that GMRES reached
+    stationarity: float  # ‖F‖∞
+    lam_u: np.ndarray  # (nu, N): γ/(ubu − u) − γ/(u − lbu)
 
 
-def _least_squares(H: list, beta: ca.MX, k: int) -> tuple[list, ca.MX]:
-    """(y, |g_k|): min ‖β e1 − H y‖ by Givens rotations, then back substitution; |g_k| the residual norm."""
-    g = [beta] + [0] * k
-    R = [row[:] for row in H]
-    rotations = []
-    for j in range(k):
-        for i, (c, s) in enumerate(rotations):
-            R[i][j], R[i + 1][j] = c * R[i][j] + s * R[i + 1][j], -s * R[i][j] + c * R[i + 1][j]
-        r = ca.sqrt(R[j][j] ** 2 + R[j + 1][j] ** 2)
-        c = ca.if_else(r > 0, R[j][j] / ca.fmax(r, TINY), 1)
-        s = ca.if_else(r > 0, R[j + 1][j] / ca.fmax(r, TINY), 0)
-        rotations.append((c, s))
-        R[j][j], R[j + 1][j] = r, 0
-        g[j], g[j + 1] = c * g[j], -s * g[j]
-    y = [0] * k
-    for j in reversed(range(k)):
-        acc = g[j] - sum(R[j][i] * y[i] for i in range(j + 1, k))
-        y[j] = ca.if_else(ca.fabs(R[j][j]) > 0, acc / ca.if_else(ca.fabs(R[j][j]) > 0, R[j][j], 1), 0)
-    return y, ca.fabs(g[k])
+class Continuation:
+    """The compiled C/GMRES(k) update of one OCP; holds no reference to the OCP (cached per OCP)."""
+
+    def __init__(self, ocp: OCP, krylov_dim: int, jit: bool) -> None:
+        fun = cgmres_step.continuation_update(ocp, krylov_dim, FRACTION_TO_BOUNDARY)
+        ins = fun.mx_in()
+        self._call = Compiled("pmp_cgmres_step", ins, fun.call(ins), jit=jit)
+        self.compiled = self._call.compiled  # False: no C compiler, CasADi's virtual machine runs it
+        self.krylov_dim = krylov_dim
+        self._shapes = {"u_next": (ocp.nu, ocp.N), "F": (ocp.nu, ocp.N), "lam_u": (ocp.nu, ocp.N)}
+
+    def __call__(self, U: np.ndarray, x0: np.ndarray, P: np.ndarray, c: np.ndarray, F_prev: np.ndarray,
+                 D: np.ndarray, gamma: float, zeta_dt: float, h: float) -> Update:
+        """One update from the shifted guess U (nu, N) with the data (x̂, P (np × N+1), c).
+
+        F_prev: the previous update's residual (any shape, read column-major, i.e. stage by stage);
+        D: the model curvature of the preconditioner, the same layout; ζΔt, h as in the options.
+        """
+        out = dict(zip(OUTPUTS, self._call(U, x0, P, c, F_prev, D, gamma, zeta_dt, h)))
+        for key, shape in self._shapes.items():
+            out[key] = out[key].reshape(shape, order="F")
+        return Update(out["u_next"], out["F"], float(out["Phi"][0, 0]), out["Z"], out["Lam"], out["J"].ravel(),
+                      float(out["gmres_residual"][0, 0]), float(out["stationarity"][0, 0]), out["lam_u"])
 
 
-def continuation_update(model: ca.Function, residual: ca.Function, nu: int, N: int, nx: int, n_p: int,
-                        lbu: np.ndarray, ubu: np.ndarray, k: int, fraction: float) -> ca.Function:
-    """(u, θ, F_prev, D, γ, ζΔt, h) → (u⁺, F, Φ, Z, Λ, J, ‖GMRES residual‖) at u⁺.
+def krylov_dimension(option: int, n: int) -> int:
+    """The Krylov dimension k for n = N·nu unknowns: ``option``, or for 0 ⌈n/8⌉ kept in [15, 20]; at most n.
 
-    ``model``: (vec U, θ) → vec F_model; ``residual``: the backend's (U, x̂, P, c, γ, δ, ν, ρ) → (F, Φ, Z, Λ, J).
+    Measured on paper-ws, 100-step closed loops, ζΔt = 1 (the drift bound 1e-2·max(1, ‖∇f‖∞) is ~6e3):
+    N = 10 (n = 40): k = 15 tracks IPOPT within 3.2e-2, k = 10 within 8.6e-2. N = 40 (n = 160): k = 15
+    drifted 15-28 times; k = 20 never (‖H_ω‖∞ median 10-12, max 3e2-5e2); k = 30, 40 at most once but with
+    maxima of 5e3 … 1e4; k ≥ 60 drifted on every other step, k = n as well. N = 80 (n = 320): k = 20
+    never (median 42, max 5.9e2), k = 40 never but median 4e2, max 8.2e3. A more exact step is worse,
+    likely because the undamped step resolves the weakly determined directions (the diagonal
+    preconditioner leaves a spectrum of ~1e-3 … 2e2 at N = 40) from forward differences, which a
+    small k leaves alone; clipping the whole step instead of each component drifted more.
+    ζΔt = 0.5 (k = 40, N = 40) drifted 7 times: the default ζΔt = 1 stays.
     """
-    n = nu * N
-    u = ca.MX.sym("u", n)
-    theta = ca.MX.sym("theta", model.size1_in(1))
-    F_prev = ca.MX.sym("F_prev", n)
-    D = ca.MX.sym("D", n)
-    gamma, zeta_dt, h = ca.MX.sym("gamma"), ca.MX.sym("zeta_dt"), ca.MX.sym("h")
-    has_lb, has_ub = np.tile(np.isfinite(lbu), N).astype(float), np.tile(np.isfinite(ubu), N).astype(float)
-    lb0, ub0 = np.where(has_lb > 0, np.tile(lbu, N), 0.0), np.where(has_ub > 0, np.tile(ubu, N), 0.0)
-    # Gaps to the finite bounds; 1 where a bound is infinite (masked out below).
-    lo = has_lb * (u - lb0) + (1 - has_lb)
-    hi = has_ub * (ub0 - u) + (1 - has_ub)
-    grad_b = gamma * (has_ub / hi - has_lb / lo)
-    curv_b = gamma * (has_lb / lo**2 + has_ub / hi**2)
-    Fm0 = model(u, theta)
-    b = -(Fm0 + grad_b) + (1 - zeta_dt) * ca.vertcat(F_prev[nu:], F_prev[n - nu:])
-    M = D + curv_b
+    return min(n, option if option > 0 else min(20, max(15, -(-n // 8))))
 
-    def jvp(v: ca.MX) -> ca.MX:
-        w = v / M
-        size = ca.fmax(ca.norm_2(w), TINY)
-        return (model(u + (h / size) * w, theta) - Fm0) * (size / h) + curv_b * w
 
-    V, H, beta = _arnoldi(jvp, b, k)
-    y, res = _least_squares(H, beta, k)
-    du = ca.mtimes(ca.horzcat(*V[:k]), ca.vertcat(*y)) / M
-    du = ca.fmin(ca.fmax(du, -(has_lb * fraction * lo + (1 - has_lb) * BIG)), has_ub * fraction * hi + (1 - has_ub) * BIG)
-    u_new = u + du
-    x0 = theta[:nx]
-    P = ca.reshape(theta[nx:nx + n_p * (N + 1)], n_p, N + 1)
-    c = theta[nx + n_p * (N + 1):]
-    n_b = residual.size1_in(5)
-    F, Phi, Z, Lam, J = residual(ca.reshape(u_new, nu, N), x0, P, c, gamma, ca.DM.zeros(n_b), ca.DM.zeros(n_b), 1.0)
-    return ca.Function("cgmres_update", [u, theta, F_prev, D, gamma, zeta_dt, h], [u_new, F, Phi, Z, Lam, J, res])
+def continuation(ocp: OCP, krylov_dim: int, jit: bool) -> Continuation:
+    """The compiled update of this OCP for the option ``krylov_dim`` (see krylov_dimension), built once per OCP."""
+    k = krylov_dimension(krylov_dim, ocp.N * ocp.nu)
+    return per_ocp(ocp, ("pmp-cgmres-step", k, jit), lambda: Continuation(ocp, k, jit))

@@ -16,8 +16,8 @@ import numpy as np
 
 from problems.ocp import OCP
 from solvers.compiled import Compiled
-from solvers.pmp.bounds import FRACTION_TO_BOUNDARY, InputBounds
-from solvers.pmp.cgmres import continuation_update
+from solvers.pmp.bounds import InputBounds
+from solvers.pmp.riccati import PIVOT_FLOOR, StageBlocks, hessian_diagonal, riccati_solve
 
 
 def _barrier(u: ca.SX, lb: np.ndarray, ub: np.ndarray) -> ca.SX:
@@ -40,10 +40,6 @@ class Theta:
         self.nu = np.zeros(len(delta))
         self.rho = 1.0
         self.deadline = np.inf  # perf_counter time past which Newton stops with "timeout" (option time_limit)
-
-    def vector(self) -> np.ndarray:
-        """(x̂, vec P, c): the model function's data."""
-        return np.concatenate([self.x0, self.P.ravel(order="F"), self.c])
 
     def args(self, gamma: float) -> list:
         return [self.x0, self.P, self.c, gamma, self.delta, self.nu, self.rho]
@@ -81,19 +77,39 @@ def _forward(ocp: OCP, bounded: tuple[int, ...], bounds: InputBounds, s: SimpleN
     return Z, J, c_eff, ca.dot(s.c, J) + al - s.gamma * barrier
 
 
+def _stage(ocp: OCP) -> SimpleNamespace:
+    """One stage's symbols (z, u, λ_{k+1}, p, c, W_i,k) with ℓ_k, the Hamiltonian ℓ_k + λᵀh (no barrier), and E."""
+    nx, nu, n_obj = ocp.nx, ocp.nu, len(ocp.objectives)
+    s = SimpleNamespace(z=ca.SX.sym("z", nx), u=ca.SX.sym("u", nu), lam=ca.SX.sym("lam", nx),
+                        p=ca.SX.sym("p", ocp.np_stage), w=ca.SX.sym("c", n_obj))
+    # Per-stage weights enter as parameters of one stage function.
+    s.W = [ca.SX.sym(f"W{i}", ob.stage_weight.shape[1]) for i, ob in enumerate(ocp.objectives)]
+    ell = sum(s.w[i] * _squares(ob.stage_residual(s.z, s.u, s.p), s.W[i]) for i, ob in enumerate(ocp.objectives))
+    s.h = ocp.dynamics(s.z, s.u)
+    s.H = ell + ca.dot(s.lam, s.h)
+    s.E = sum(s.w[i] * _squares(ob.terminal_residual(s.z, s.p), ob.terminal_weight)
+              for i, ob in enumerate(ocp.objectives))
+    # The Gauss-Newton Hessians: 2 Σ_i c_i (∂r_i)ᵀ diag(W_i) ∂r_i, positive semidefinite for c, W ≥ 0.
+    w = ca.vertcat(s.z, s.u)
+    s.G = sum(2 * s.w[i] * _gram(ca.jacobian(ob.stage_residual(s.z, s.u, s.p), w), s.W[i])
+              for i, ob in enumerate(ocp.objectives))
+    s.GN = sum(2 * s.w[i] * _gram(ca.jacobian(ob.terminal_residual(s.z, s.p), s.z), ob.terminal_weight)
+               for i, ob in enumerate(ocp.objectives))
+    return s
+
+
+def _gram(Jr: ca.SX, W) -> ca.SX:
+    """Jrᵀ diag(W) Jr."""
+    return ca.mtimes(Jr.T, ca.mtimes(ca.diag(W), Jr))
+
+
 def _adjoint(ocp: OCP, Z: list, s: SimpleNamespace, c_eff: ca.SX) -> tuple[ca.SX, ca.SX]:
     """(∇_u ℓ_k + (∂h/∂u)ᵀ λ_{k+1} per column, Λ): costates (17c) by the exact discrete adjoint of h."""
-    N, nx, nu, n_obj = ocp.N, ocp.nx, ocp.nu, len(ocp.objectives)
-    z, u, lam, p, w = (ca.SX.sym("z", nx), ca.SX.sym("u", nu), ca.SX.sym("lam", nx), ca.SX.sym("p", ocp.np_stage),
-                       ca.SX.sym("c", n_obj))
-    # Per-stage weights enter as parameters of one stage function.
-    Wk = [ca.SX.sym(f"W{i}", ob.stage_weight.shape[1]) for i, ob in enumerate(ocp.objectives)]
-    ell = sum(w[i] * _squares(ob.stage_residual(z, u, p), Wk[i]) for i, ob in enumerate(ocp.objectives))
-    H = ell + ca.dot(lam, ocp.dynamics(z, u))
-    dH = ca.gradient(H, ca.vertcat(z, u))  # one reverse sweep gives H_z and H_u
-    stage = ca.Function("H_grad", [z, u, lam, p, w, *Wk], [dH[:nx], dH[nx:]], {"cse": True})
-    E = sum(w[i] * _squares(ob.terminal_residual(z, p), ob.terminal_weight) for i, ob in enumerate(ocp.objectives))
-    terminal = ca.Function("E_grad", [z, p, w], [ca.gradient(E, z)], {"cse": True})
+    N, nx = ocp.N, ocp.nx
+    st = _stage(ocp)
+    dH = ca.gradient(st.H, ca.vertcat(st.z, st.u))  # one reverse sweep gives H_z and H_u
+    stage = ca.Function("H_grad", [st.z, st.u, st.lam, st.p, st.w, *st.W], [dH[:nx], dH[nx:]], {"cse": True})
+    terminal = ca.Function("E_grad", [st.z, st.p, st.w], [ca.gradient(st.E, st.z)], {"cse": True})
     lams = [None] * (N + 1)
     lams[N] = terminal(Z[N], s.P[:, N], c_eff)
     Hu = [None] * N
@@ -104,10 +120,58 @@ def _adjoint(ocp: OCP, Z: list, s: SimpleNamespace, c_eff: ca.SX) -> tuple[ca.SX
     return ca.horzcat(*Hu), ca.horzcat(*lams)
 
 
-class Functions(InputBounds):
-    """The compiled sweeps of one OCP: H_ω(U) and its Jacobian, Φ(U), states, costates."""
+def _blocks(ocp: OCP, n_rhs: int) -> tuple[list, list, list]:
+    """(inputs, blocks, steps) of the MX functions of Φ's Hessian by stages.
 
-    def __init__(self, ocp: OCP, bounded: tuple[int, ...], krylov_dim: int = 0, jit: bool = False) -> None:
+    inputs: Z, U, Λ, P, c_eff, the barrier's curvature Γ (nu × N), right-hand sides R (nu × n_rhs·N);
+    blocks: H_zz, H_zu, H_uu + Γ_k, A, B per stage side by side, E_zz (solvers.pmp.riccati.StageBlocks);
+    steps: the Riccati steps D = −(∇²Φ + E)⁻¹ R with their pivot ratio, exact and Gauss-Newton.
+    One stage function of the Hamiltonian's second derivatives (and the Gauss-Newton ones) and the
+    dynamics Jacobians, mapped over the N stages: its code does not grow with N (a loop when compiled).
+    """
+    N, nx, nu = ocp.N, ocp.nx, ocp.nu
+    st = _stage(ocp)
+    w = ca.vertcat(st.z, st.u)
+    Hww = ca.hessian(st.H, w)[0]
+    curv = ca.SX.sym("curvature", nu)
+    Gamma = ca.diag(curv)
+    stage = ca.Function("pmp_stage_blocks", [st.z, st.u, st.lam, st.p, st.w, curv, *st.W],
+                        [Hww[:nx, :nx], Hww[:nx, nx:], Hww[nx:, nx:] + Gamma, ca.jacobian(st.h, st.z),
+                         ca.jacobian(st.h, st.u), st.G[:nx, :nx], st.G[:nx, nx:], st.G[nx:, nx:] + Gamma],
+                        {"cse": True})
+    terminal = ca.Function("pmp_terminal_block", [st.z, st.p, st.w], [ca.hessian(st.E, st.z)[0], st.GN],
+                           {"cse": True})
+    Z, U, Lam = ca.MX.sym("Z", nx, N + 1), ca.MX.sym("U", nu, N), ca.MX.sym("Lam", nx, N + 1)
+    P, c = ca.MX.sym("P", ocp.np_stage, N + 1), ca.MX.sym("c", len(ocp.objectives))
+    C, R = ca.MX.sym("curvature", nu, N), ca.MX.sym("R", nu, n_rhs * N)
+    W = [ca.DM(ob.stage_weight.T) for ob in ocp.objectives]  # (nr, N): stage k in column k
+    Hzz, Hzu, Huu, A, B, Gzz, Gzu, Guu = stage.map(N)(Z[:, :N], U, Lam[:, 1:], P[:, :N], c, C, *W)
+    Ezz, GN = terminal(Z[:, N], P[:, N], c)
+    exact = riccati_solve(Hzz, Hzu, Huu, A, B, Ezz, R, N, n_rhs)
+    gauss_newton = riccati_solve(Gzz, Gzu, Guu, A, B, GN, R, N, n_rhs)
+    return [Z, U, Lam, P, c, C, R], [Hzz, Hzu, Huu, A, B, Ezz], [*exact, *gauss_newton]
+
+
+def _rollout(ocp: OCP) -> tuple[list, list]:
+    """(inputs x̂, Ū, Z̄, k̃, K, α; output U(α)): the inputs u_k = ū_k + α k̃_k + K_k (z_k − z̄_k) along h from x̂.
+
+    One stage folded over the N stages (mapaccum), K_k in columns k·nx … (k+1)·nx − 1 of K (nu × nx·N).
+    """
+    N, nx, nu = ocp.N, ocp.nx, ocp.nu
+    z, ub, zb, kt, K, a = (ca.SX.sym("z", nx), ca.SX.sym("u", nu), ca.SX.sym("zb", nx), ca.SX.sym("k", nu),
+                           ca.SX.sym("K", nu, nx), ca.SX.sym("alpha"))
+    u = ub + a * kt + ca.mtimes(K, z - zb)
+    stage = ca.Function("pmp_rollout_stage", [z, ub, zb, kt, K, a], [ocp.dynamics(z, u), u])
+    x0, U, Zb, Kt = ca.MX.sym("x0", nx), ca.MX.sym("U", nu, N), ca.MX.sym("Z", nx, N + 1), ca.MX.sym("k", nu, N)
+    Ks, alpha = ca.MX.sym("K", nu, nx * N), ca.MX.sym("alpha")
+    _, Ua = stage.mapaccum("pmp_rollout_fold", N)(x0, U, Zb[:, :N], Kt, Ks, alpha)
+    return [x0, U, Zb, Kt, Ks, alpha], [Ua]
+
+
+class Functions(InputBounds):
+    """The compiled sweeps of one OCP: H_ω(U), Φ(U), states, costates, the stage blocks of Φ's Hessian."""
+
+    def __init__(self, ocp: OCP, bounded: tuple[int, ...], jit: bool = False) -> None:
         super().__init__(ocp.lbu, ocp.ubu)
         N, nx, nu = ocp.N, ocp.nx, ocp.nu
         self.bounded = bounded
@@ -119,33 +183,125 @@ class Functions(InputBounds):
                                              for k in range(N)])
         ins = [U, s.x0, s.P, s.c, s.gamma, s.delta, s.nu, s.rho]
         self._residual = Compiled("pmp_residual", ins, [F, Phi, Zm, Lam, J])
-        # (Eliminating common subexpressions of the dense Jacobian costs more to build than it saves.)
-        self._newton = Compiled("pmp_newton", ins, [F, ca.jacobian(ca.vec(F), ca.vec(U)), Phi], cse=False)
         self._gradient = Compiled("pmp_gradient", ins, [ca.gradient(ca.dot(s.c, J), U)])
         self._objectives = Compiled("pmp_J", ins, [J])
-        if not bounded and krylov_dim:  # C/GMRES: one compiled call per update
-            residual = ca.Function("pmp_residual", ins, [F, Phi, Zm, Lam, J], {"cse": True})
-            model = ca.Function("pmp_model", [ca.vec(U), ca.vertcat(s.x0, ca.vec(s.P), s.c)], [ca.vec(F_model)],
-                                {"cse": True})
-            update = continuation_update(model, residual, nu, N, nx, ocp.np_stage, self.lbu, self.ubu,
-                                         krylov_dim, FRACTION_TO_BOUNDARY)
-            # Compiled to C once, then loaded from the on-disk cache (by the function's hash).
-            self._update = Compiled("pmp_cgmres_update", update.mx_in(), update.call(update.mx_in()), jit=jit)
+        if bounded:  # the gradients of the bounded objectives: the AL's rank-one Hessian terms
+            self._bounded_gradients = Compiled("pmp_bounded_gradients", ins,
+                                               [ca.jacobian(J[list(bounded)], ca.vec(U))])
+        ins_b, blocks, steps = _blocks(ocp, 1 + len(bounded))
+        self._blocks = Compiled("pmp_blocks", ins_b[:6], blocks)
+        self._steps = Compiled("pmp_riccati", ins_b, steps, jit=jit)
+        self._rollout = Compiled("pmp_rollout", *_rollout(ocp), jit=jit)
+        self._dense = None  # the dense Jacobian of H_ω, built on first use (newton)
+        self._sizes = (N, nx, nu)
 
     # numeric wrappers, U as (nu, N)
     def residual(self, U: np.ndarray, th: Theta, gamma: float) -> tuple:
+        """(H_ω, Φ, Z, Λ, J) at U."""
         F, Phi, Z, Lam, J = self._residual(U, *th.args(gamma))
         return F, float(Phi[0, 0]), Z, Lam, J
 
-    def merit(self, U: np.ndarray, th: Theta, gamma: float) -> tuple[np.ndarray, float]:
+    def merit(self, U: np.ndarray, th: Theta, gamma: float) -> tuple:
+        """residual(U), or Φ = NaN (and nothing else) where U is not strictly inside the bounds."""
         if not self.strictly_inside(U):
-            return np.full(U.shape, np.nan), float("nan")
-        F, Phi = self.residual(U, th, gamma)[:2]
-        return F, Phi
+            return None, float("nan"), None, None, None
+        return self.residual(U, th, gamma)
+
+    def blocks(self, U: np.ndarray, th: Theta, Z: np.ndarray, Lam: np.ndarray, J: np.ndarray) -> StageBlocks:
+        """The stage blocks of Φ's Hessian less the barrier's curvature, at U with its Z, Λ and J.
+
+        The Hamiltonian is weighted by the AL's effective weights c_j + max(0, ν_j + ρ(J_j − δ_j)).
+        """
+        N, nx, nu = self._sizes
+        Hzz, Hzu, Huu, A, B, Ezz = self._blocks(Z, U, Lam, th.P, self._effective(th, J)[0], np.zeros((nu, N)))
+
+        def split(M: np.ndarray, cols: int) -> np.ndarray:  # (rows, cols·N) side by side -> (N, rows, cols)
+            return np.ascontiguousarray(M.reshape(M.shape[0], N, cols).transpose(1, 0, 2))
+
+        return StageBlocks(split(Hzz, nx), split(Hzu, nu), split(Huu, nu), split(A, nx), split(B, nu), Ezz)
+
+    def newton_step(self, U: np.ndarray, th: Theta, gamma: float, F: np.ndarray, Z: np.ndarray, Lam: np.ndarray,
+                    J: np.ndarray) -> tuple[np.ndarray, bool, tuple]:
+        """(d (nu, N), exact Hessian used, feedback for ``trial``): the Riccati Newton step (solvers.pmp.riccati).
+
+        The exact step where the Hessian's pivots are positive definite (to rounding), else the
+        Gauss-Newton step. The augmented Lagrangian's rank-m term ρ Σ_j ∇J_j ∇J_jᵀ (active bounds j: it
+        couples all stages) by Sherman-Morrison-Woodbury on the same factorisation H: with y = −H⁻¹H_ω and
+        the columns of Y = H⁻¹Gᵀ, G the rows ∇J_jᵀ, d = y − Y (I/ρ + G Y)⁻¹ G y.
+        """
+        N, nx, nu = self._sizes
+        c_eff, active = self._effective(th, J)
+        m = 1 + len(self.bounded)
+        R = np.zeros((nu, N, m))
+        R[:, :, 0] = F
+        G = self._active_gradients(U, th, J)
+        if G is not None:
+            R[:, :, 1:][:, :, active] = G.reshape(-1, N, nu).transpose(2, 1, 0)
+        curvature = self.barrier_derivatives(U, gamma)[1]
+        out = self._steps.flat(Z, U, Lam, th.P, c_eff, curvature, R.reshape(nu, N * m))
+        exact = bool(out[1][0] > -PIVOT_FLOOR)
+        D, _, K, DZ = out[:4] if exact else out[4:]
+        D = D.reshape(N, m, nu).transpose(2, 0, 1)  # column-major (nu, N·m) -> (nu, N, m)
+        DZ = DZ.reshape(N, m, nx).transpose(2, 0, 1)  # δz_{k+1} per right-hand side
+        d, dz = D[:, :, 0].copy(), DZ[:, :, 0].copy()
+        K = K.reshape(N, nx, nu).transpose(0, 2, 1).copy()  # K_k (N, nu, nx)
+        if G is not None:
+            y = d.ravel(order="F")
+            Y = -D[:, :, 1:][:, :, active].reshape(nu * N, -1, order="F")
+            coef = np.linalg.solve(np.eye(len(G)) / th.rho + G @ Y, G @ y)
+            d = (y - Y @ coef).reshape(d.shape, order="F")
+            dz = dz + DZ[:, :, 1:][:, :, active] @ coef
+        # the state response δz_k of the linearised dynamics to d, δz_0 = 0
+        dz = np.concatenate([np.zeros((nx, 1)), dz[:, :-1]], axis=1)
+        return d, exact, (K, d - np.einsum("kij,jk->ik", K, dz), Z)
+
+    def trial(self, U: np.ndarray, th: Theta, feedback: tuple, alpha: float) -> np.ndarray:
+        """U(α) = (ū_k + α k̃_k + K_k (z_k(α) − z̄_k))_k along h from x̂, ``feedback`` = (K, k̃, Z̄) of newton_step.
+
+        k̃_k = d_k − K_k δz_k with δz the linearised states' response to d: the curve leaves U along d,
+        U(α) = U + α d + O(α²), and K_k feeds the nonlinear states' deviation back (solvers.pmp.newton).
+        """
+        K, kt, Z = feedback
+        return self._rollout(th.x0, U, Z, kt, K.transpose(1, 0, 2).reshape(K.shape[1], -1), alpha)[0]
+
+    def model_curvature(self, U: np.ndarray, th: Theta, gamma: float) -> np.ndarray:
+        """diag ∇²Φ less the barrier's curvature, (nu, N): the model part of the Jacobian's diagonal."""
+        _, _, Z, Lam, J = self.residual(U, th, gamma)
+        D = hessian_diagonal(self.blocks(U, th, Z, Lam, J))
+        G = self._active_gradients(U, th, J)
+        if G is not None:
+            D = D + th.rho * np.sum(G**2, axis=0).reshape(D.shape, order="F")
+        return D
 
     def newton(self, U: np.ndarray, th: Theta, gamma: float) -> tuple:
-        F, Jac, Phi = self._newton(U, *th.args(gamma))
+        """(H_ω, its dense Jacobian ∇²Φ by AD, Φ): an independent check of the structured step; unused by the solve.
+
+        Built on first use: its AD costs ~N³ (seconds at N = 40).
+        """
+        if self._dense is None:
+            f = self._residual.function
+            ins = [ca.SX.sym(f.name_in(i), f.sparsity_in(i)) for i in range(f.n_in())]
+            F, Phi = f.call(ins)[:2]
+            # (Eliminating common subexpressions of the dense Jacobian costs more to build than it saves.)
+            self._dense = Compiled("pmp_newton", ins, [F, ca.jacobian(ca.vec(F), ca.vec(ins[0])), Phi], cse=False)
+        F, Jac, Phi = self._dense(U, *th.args(gamma))
         return F, Jac, float(Phi[0, 0])
+
+    def _effective(self, th: Theta, J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(c_eff, active): the AL's weights c_j + max(0, ν_j + ρ(J_j − δ_j)) and which bounds' terms are active."""
+        c = np.array(th.c, float)
+        m = th.nu + th.rho * (np.ravel(J)[list(self.bounded)] - th.delta)
+        c[list(self.bounded)] += np.maximum(0.0, m)
+        return c, m > 0
+
+    def _active_gradients(self, U: np.ndarray, th: Theta, J: np.ndarray) -> np.ndarray | None:
+        """∇J_j in vec U (rows) of the bounded objectives whose AL term is active, or None."""
+        if not self.bounded:
+            return None
+        active = self._effective(th, J)[1]
+        if not np.any(active):
+            return None
+        return self._bounded_gradients(U, *th.args(0.0))[0][active]
 
     def gradient(self, U: np.ndarray, th: Theta) -> np.ndarray:
         return self._gradient(U, *th.args(0.0))[0]
@@ -153,8 +309,3 @@ class Functions(InputBounds):
     def objectives(self, U: np.ndarray, th: Theta) -> np.ndarray:
         return self._objectives(U, *th.args(0.0))[0].ravel()
 
-    def update(self, U: np.ndarray, th: Theta, F_prev: np.ndarray, D: np.ndarray, gamma: float,
-               zeta_dt: float, h: float) -> tuple:
-        """One C/GMRES update (solvers.pmp.cgmres): (U⁺, F, Φ, Z, Λ, J, GMRES residual)."""
-        u, F, Phi, Z, Lam, J, res = self._update(U, th.vector(), F_prev, D, gamma, zeta_dt, h)
-        return u.reshape(U.shape, order="F"), F, float(Phi[0, 0]), Z, Lam, J, float(res[0, 0])

@@ -1,12 +1,17 @@
 """Newton on the stationarity conditions H_ω(U) = 0 (17e), with the barrier homotopy.
 
-The exact Jacobian by AD (Φ's Hessian), equilibrated, with a diagonal shift when it is not
-positive definite, the fraction-to-boundary rule (U stays strictly inside the bounds) and an
-Armijo backtracking line search on Φ. From a cold start the barrier weight decreases
-geometrically, ``gamma_init``, ``gamma_init``·``gamma_factor``, … down to γ; a warm start
-solves at γ directly. Converged: |H_ω| ≤ ``tol``·max(1, ‖∇f‖∞) (scaled with the level)
-plus the barrier term's rounding error, or a Newton step below STEP_TOL relative, or a
-predicted decrease of Φ below 1e3·eps·|Φ|.
+The Newton step by the Riccati recursion over the stages (solvers.pmp.riccati: the exact
+Hessian of Φ in O(N), the Gauss-Newton one where that is not positive definite), then an
+Armijo backtracking line search on Φ along the feedback rollout U(α) (Functions.trial:
+u_k = ū_k + α k̃_k + K_k (z_k(α) − z̄_k), tangent d at α = 0), from the fraction-to-boundary
+step of d (U stays strictly inside the bounds; a trial outside them is shortened). Along
+U + αd instead, single shooting over a long horizon (N = 80 and beyond from a cold start)
+accepted 1-3 % of each step and ended at the iteration limit: the states' deviation from
+the linearised response grows along the horizon, which the feedback removes. From a cold
+start the barrier weight decreases geometrically, ``gamma_init``, ``gamma_init``·``gamma_factor``,
+… down to γ; a warm start solves at γ directly. Converged: |H_ω| ≤ ``tol``·max(1, ‖∇f‖∞)
+(scaled with the level) plus the barrier term's rounding error, or a Newton step below
+STEP_TOL relative, or a predicted decrease of Φ below 1e3·eps·|Φ|.
 """
 
 from __future__ import annotations
@@ -46,11 +51,11 @@ def newton_homotopy(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions"
 
 def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: float) -> tuple:
     """Damped Newton on H_ω(U) = 0 with the barrier weight ``gamma``: (U, status, iterations, success)."""
-    F, Jac, Phi = fun.newton(U, theta, gamma)
+    F, Phi, Z, Lam, J = fun.residual(U, theta, gamma)
     scale = max(1.0, float(np.max(np.abs(fun.gradient(U, theta)))))
     tol = o.tol * scale * gamma / o.gamma
     for it in range(o.max_iter + 1):
-        if not (np.all(np.isfinite(F)) and np.all(np.isfinite(Jac)) and np.isfinite(Phi)):
+        if not (np.all(np.isfinite(F)) and np.isfinite(Phi) and np.all(np.isfinite(Z)) and np.all(np.isfinite(Lam))):
             return U, "non-finite evaluation", it, False
         if np.all(np.abs(F) <= tol + fun.rounding(U, gamma)):
             return U, "converged", it, True
@@ -58,61 +63,39 @@ def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: 
             break
         if time.perf_counter() > theta.deadline:
             return U, "timeout", it, False
-        d = descent_direction(Jac, F.ravel(order="F")).reshape(U.shape, order="F")
-        slope = float(F.ravel(order="F") @ d.ravel(order="F"))
+        d, _, feedback = fun.newton_step(U, theta, gamma, F, Z, Lam, J)
+        if not np.all(np.isfinite(d)):
+            return U, "non-finite evaluation", it, False
+        slope = float(np.sum(F * d))
         # Near an active bound H_ω cannot be computed better than ~λ²·eps·|u|/γ (the gap
         # u − lb ≈ γ/λ loses digits): the iteration also ends when the Newton step is
         # negligible or the decrease it predicts is below the precision of Φ.
         if (np.max(np.abs(d)) <= STEP_TOL * max(1.0, float(np.max(np.abs(U))))
                 or -slope <= 1e3 * EPS * max(1.0, abs(Phi))):
             return U, "converged", it, True
-        step, trial, Phi_t = _backtrack(fun, U, d, theta, gamma, Phi, slope)
-        if step < MIN_STEP or Phi - Phi_t <= 10 * EPS * max(1.0, abs(Phi)):
+        step, trial, evaluated = _backtrack(fun, U, d, feedback, theta, gamma, Phi, slope)
+        if step < MIN_STEP or Phi - evaluated[1] <= 10 * EPS * max(1.0, abs(Phi)):
             # Φ cannot decrease any further in floating point: accept if stationary enough.
             ok = bool(np.all(np.abs(F) <= 1e3 * (tol + fun.rounding(U, gamma))))
             return U, "converged" if ok else "line search failed", it, ok
         U = trial
-        F, Jac, Phi = fun.newton(U, theta, gamma)
+        F, Phi, Z, Lam, J = evaluated
     return U, "maximum iterations", o.max_iter, False
 
 
-def _backtrack(fun: Functions, U: np.ndarray, d: np.ndarray, theta: Theta, gamma: float, Phi: float,
-               slope: float) -> tuple[float, np.ndarray, float]:
-    """Armijo backtracking on Φ from the fraction-to-boundary step: (step, trial U, Φ there).
+def _backtrack(fun: Functions, U: np.ndarray, d: np.ndarray, feedback: tuple, theta: Theta, gamma: float,
+               Phi: float, slope: float) -> tuple[float, np.ndarray, tuple]:
+    """Armijo backtracking on Φ from the fraction-to-boundary step: (step, trial U, residual there).
 
     Below MIN_STEP it stops with the step below it and the last trial evaluated (at twice that step).
     """
     step = fun.max_step(U, d)
     while True:
-        trial = U + step * d
-        _, Phi_t = fun.merit(trial, theta, gamma)
+        trial = fun.trial(U, theta, feedback, step)
+        evaluated = fun.merit(trial, theta, gamma)
+        Phi_t = evaluated[1]
         if np.isfinite(Phi_t) and Phi_t <= Phi + ARMIJO * step * slope:
-            return step, trial, Phi_t
+            return step, trial, evaluated
         step *= 0.5
         if step < MIN_STEP:
-            return step, trial, Phi_t
-
-
-def descent_direction(Jac: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Solve (Jac + σD) d = −F, D = |diag Jac|, σ ≥ 0 the smallest shift (×10 from 1e-10) that makes it positive definite.
-
-    The Jacobian is equilibrated first, S = D^{-1/2} Jac D^{-1/2} (unit diagonal), and the shift is σI on S:
-    each variable's own curvature times σ. A shift relative to the largest diagonal entry instead (the
-    barrier's γ/gap² at a nearly active bound, 1e9-1e12) swamped the model's curvature (1e-3-1) in the free
-    directions by 10-1e4: Newton degenerated to a scaled steepest descent and stalled at the iteration limit
-    0.03-50 % above the solution (measured on the off-path cold starts, the figure-eight and the waypoints).
-    """
-    Jac = 0.5 * (Jac + Jac.T)  # the Hessian of Φ, symmetric up to rounding
-    diag = np.abs(np.diag(Jac))
-    diag = np.maximum(diag, 1e-12 * max(1.0, float(np.max(diag))))
-    s = 1.0 / np.sqrt(diag)
-    S = Jac * s[:, None] * s[None, :]
-    eye = np.eye(len(F))
-    shift = 0.0
-    while True:
-        try:
-            L = np.linalg.cholesky(S + shift * eye)
-            break
-        except np.linalg.LinAlgError:
-            shift = 1e-10 if shift == 0.0 else 10.0 * shift
-    return -s * np.linalg.solve(L.T, np.linalg.solve(L, s * F))
+            return step, trial, evaluated

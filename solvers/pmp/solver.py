@@ -12,6 +12,7 @@ from problems.errors import ScenarioError
 from problems.ocp import OCP, Guess, Scalarization
 from solvers.compiled import per_ocp
 from solvers.pmp.augmented import augmented_lagrangian
+from solvers.pmp.cgmres import continuation
 from solvers.pmp.functions import Functions, Theta
 from solvers.pmp.newton import newton_homotopy
 from solvers.result import SolveResult
@@ -70,10 +71,8 @@ class PMPSolver:
 
     # -- construction ---------------------------------------------------------------
     def _functions(self, ocp: OCP, bounded: tuple[int, ...]) -> Functions:
-        # Only C/GMRES without objective bounds builds the update, the only function jit compiles.
-        k = self.options.krylov_dim if self.method == "cgmres" and not bounded else 0
-        jit = self.options.jit and k > 0
-        return per_ocp(ocp, ("pmp-functions", bounded, k, jit), lambda: Functions(ocp, bounded, k, jit))
+        jit = self.options.jit  # compiles Newton's step functions
+        return per_ocp(ocp, ("pmp-functions", bounded, jit), lambda: Functions(ocp, bounded, jit))
 
     def _memory(self, ocp: OCP) -> dict:
         """C/GMRES: (F_{t−1}, D) per set of bounded objectives, kept from this solver's previous call."""
@@ -100,9 +99,10 @@ class PMPSolver:
         memory = self._memory(ocp) if continuation else {}
         kept = memory.pop(bounded, None)
         if continuation and kept is not None and guess.lam_dyn is not None:
-            out = self._update(fun, U, theta, *kept)
+            out = self._update(ocp, U, theta, *kept)
         else:
-            scale = max(1.0, float(np.max(np.abs(fun.gradient(U, theta)))))  # Newton's own tolerance scale
+            # Newton's own tolerance scale, kept for the continuation's drift rule
+            scale = max(1.0, float(np.max(np.abs(fun.gradient(U, theta))))) if continuation else 1.0
             out = self._converge(fun, U, theta, guess, continuation)
             out.scale = scale
         finite = bool(np.all(np.isfinite(out.F)) and np.all(np.isfinite(out.Z)) and np.isfinite(out.Phi))
@@ -122,13 +122,14 @@ class PMPSolver:
                           "gamma": self.options.gamma})
         return self._result(out, fun, theta, scal, time.perf_counter() - start)
 
-    def _update(self, fun: Functions, U: np.ndarray, theta: Theta, F_prev: np.ndarray, D: np.ndarray,
+    def _update(self, ocp: OCP, U: np.ndarray, theta: Theta, F_prev: np.ndarray, D: np.ndarray,
                 scale: float) -> _Outcome:
-        """One C/GMRES continuation update from the shifted guess (solvers.pmp.cgmres)."""
+        """One C/GMRES continuation update from the shifted guess: one compiled call (solvers.pmp.cgmres)."""
         o = self.options
-        U, F, Phi, Z, Lam, J, res = fun.update(U, theta, F_prev, D, o.gamma, o.zeta_dt, o.fd_step)
-        return _Outcome(U, F, Phi, Z, Lam, J, "continuation step", 1, True, D,
-                        {"gmres_iterations": float(o.krylov_dim), "gmres_residual": res}, scale)
+        step = continuation(ocp, o.krylov_dim, o.jit)
+        r = step(U, theta.x0, theta.P, theta.c, F_prev, D, o.gamma, o.zeta_dt, o.fd_step)
+        return _Outcome(r.U, r.F, r.Phi, r.Z, r.Lam, r.J, "continuation step", 1, True, D,
+                        {"gmres_iterations": float(step.krylov_dim), "gmres_residual": r.gmres_residual}, scale)
 
     def _converge(self, fun: Functions, U: np.ndarray, theta: Theta, guess: Guess, continuation: bool) -> _Outcome:
         """Newton to convergence (with the AL loop for objective bounds); C/GMRES's first call too."""
@@ -141,7 +142,7 @@ class PMPSolver:
         if continuation and ok:
             # The preconditioner's model curvature: the diagonal of the Jacobian at this solution
             # less the barrier's, floored, kept per stage and input for the following updates.
-            D = np.abs(np.diag(fun.newton(U, theta, gamma)[1]) - fun.barrier_derivatives(U, gamma)[1].ravel(order="F"))
+            D = np.abs(fun.model_curvature(U, theta, gamma).ravel(order="F"))
             D = np.maximum(D, 1e-8 * max(1.0, float(np.max(D))))
         F, Phi, Z, Lam, J = fun.residual(U, theta, gamma)
         return _Outcome(U, F, Phi, Z, Lam, J, status, iters, ok, D)

@@ -1,0 +1,191 @@
+"""One C/GMRES continuation update (Ohtsuka) as a single CasADi function, built from the OCP contract.
+
+Inputs (u, x̂, P, c, F_{t−1}, D, γ, ζΔt, h): u = vec U the guess (the previous solution shifted by
+one stage), θ = (x̂, P, c) the current data, F_{t−1} the previous residual, D the kept model
+curvature (a diagonal), γ the barrier weight, ζΔt the continuation gain times the period, h the
+difference step. With the stationarity residual (17e)
+
+    F(u) = F_model(u) − γ ∇(b1 + b2)(u),   F_model = ∇_u Σ_i c_i J_i by the sweeps (17a), (17c), (17d),
+
+GMRES(k) solves
+
+    F_U(u) Δu = −F(u) + (1 − ζΔt) shift(F_{t−1})
+
+with the barrier part of F_U (diagonal) applied exactly and the model part by forward differences
+(F_model(u + h w) − F_model(u))/h along unit-norm w, right-preconditioned by the diagonal
+M = D + γ (1/(u − lb)² + 1/(ub − u)²). Arnoldi uses classical Gram-Schmidt applied twice, the small
+least-squares problem Givens rotations, and the iteration count k is fixed (a breakdown leaves zero
+columns, which change nothing). Each component of Δu is shortened by the fraction-to-boundary rule,
+u⁺ = u + Δu, and the residual, Φ, states, costates, objectives, ‖F‖∞ and the barrier-implied bound
+multipliers are evaluated at u⁺ in the same call. A step is then k + 2 sweeps and O(n k²) vector
+work, n = N·nu, and Python does none of it.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import casadi as ca
+import numpy as np
+
+from problems.ocp import OCP
+
+TINY = 1e-300  # a norm floor that keeps a breakdown (a zero vector) from dividing by zero
+BIG = 1e300  # the "gap" of an infinite bound in the fraction-to-boundary clip
+
+OUTPUTS = ("u_next", "F", "Phi", "Z", "Lam", "J", "gmres_residual", "stationarity", "lam_u")
+
+
+def _stage_gradient(ocp: OCP) -> ca.Function:
+    """(z, u, λ_{k+1}, p, c, W_1 … W_m) → (H_z, H_u) of H = Σ_i c_i r_iᵀ diag(W_i) r_i + λᵀ h(z, u)."""
+    nx, nu, n_obj = ocp.nx, ocp.nu, len(ocp.objectives)
+    z, u, lam = ca.SX.sym("z", nx), ca.SX.sym("u", nu), ca.SX.sym("lam", nx)
+    p, c = ca.SX.sym("p", ocp.np_stage), ca.SX.sym("c", n_obj)
+    W = [ca.SX.sym(f"W{i}", ob.stage_weight.shape[1]) for i, ob in enumerate(ocp.objectives)]
+    ell = 0
+    for i, ob in enumerate(ocp.objectives):
+        r = ob.stage_residual(z, u, p)
+        ell += c[i] * ca.dot(W[i] * r, r)
+    dH = ca.gradient(ell + ca.dot(lam, ocp.dynamics(z, u)), ca.vertcat(z, u))  # one reverse sweep: H_z and H_u
+    return ca.Function("H_grad", [z, u, lam, p, c, *W], [dH[:nx], dH[nx:]])
+
+
+def _terminal_gradient(ocp: OCP) -> ca.Function:
+    """(z_N, p_N, c) → ∇E(z_N) = λ_N (17c)."""
+    z, p, c = ca.SX.sym("z", ocp.nx), ca.SX.sym("p", ocp.np_stage), ca.SX.sym("c", len(ocp.objectives))
+    E = 0
+    for i, ob in enumerate(ocp.objectives):
+        r = ob.terminal_residual(z, p)
+        E += c[i] * ca.dot(ob.terminal_weight * r, r)
+    return ca.Function("E_grad", [z, p, c], [ca.gradient(E, z)])
+
+
+def sweeps(ocp: OCP) -> tuple[ca.Function, ca.Function]:
+    """(model, full): (vec U, x̂, P, c) → vec F_model, and → (vec F_model, Z, Λ, J).
+
+    The forward sweep (17a), (17d) and the exact discrete adjoint (17c): F_model = ∇_u Σ_i c_i J_i,
+    stage by stage ∇_u ℓ_k + (∂h/∂u)ᵀ λ_{k+1}, is H_ω (17e) without the barrier term. The difference
+    products need F_model alone (a called function evaluates all its outputs, and J costs a third
+    of a sweep more).
+    """
+    N, nx, nu = ocp.N, ocp.nx, ocp.nu
+    u = ca.SX.sym("u", nu * N)
+    x0, P, c = ca.SX.sym("x0", nx), ca.SX.sym("P", ocp.np_stage, N + 1), ca.SX.sym("c", len(ocp.objectives))
+    U = ca.reshape(u, nu, N)
+    Z = [x0]
+    for k in range(N):
+        Z.append(ocp.dynamics(Z[-1], U[:, k]))
+    Zm = ca.horzcat(*Z)
+    J = ca.vertcat(*ocp.objective_expressions(Zm, U, P))
+    stage, terminal = _stage_gradient(ocp), _terminal_gradient(ocp)
+    lams = [None] * (N + 1)
+    lams[N] = terminal(Z[N], P[:, N], c)
+    Hu = [None] * N
+    for k in reversed(range(N)):
+        lams[k], Hu[k] = stage(Z[k], U[:, k], lams[k + 1], P[:, k], c, *[ob.stage_weight[k] for ob in ocp.objectives])
+    ins, names = [u, x0, P, c], ["u", "x0", "P", "c"]
+    F = ca.vertcat(*Hu)
+    return (ca.Function("pmp_model", ins, [F], names, ["F_model"], {"cse": True}),
+            ca.Function("pmp_sweeps", ins, [F, Zm, ca.horzcat(*lams), J], names, ["F_model", "Z", "Lam", "J"],
+                        {"cse": True}))
+
+
+def _arnoldi(jvp: Callable[[ca.MX], ca.MX], b: ca.MX, k: int) -> tuple[list, list, ca.MX]:
+    """(V, H, β): k Arnoldi steps from b, classical Gram-Schmidt applied twice; H[i][j] (k+1 × k)."""
+    beta = ca.norm_2(b)
+    V = [b / ca.fmax(beta, TINY)]
+    H = [[0] * k for _ in range(k + 1)]
+    for j in range(k):
+        w = jvp(V[j])
+        Vm = ca.horzcat(*V)
+        c1 = ca.mtimes(Vm.T, w)
+        w = w - ca.mtimes(Vm, c1)
+        c2 = ca.mtimes(Vm.T, w)
+        w = w - ca.mtimes(Vm, c2)
+        col = c1 + c2
+        for i in range(j + 1):
+            H[i][j] = col[i]
+        H[j + 1][j] = ca.norm_2(w)
+        V.append(w / ca.fmax(H[j + 1][j], TINY))
+    return V, H, beta
+
+
+def _least_squares(H: list, beta: ca.MX, k: int) -> tuple[list, ca.MX]:
+    """(y, |g_k|): min ‖β e1 − H y‖ by Givens rotations and back substitution; |g_k| the residual norm."""
+    g = [beta] + [0] * k
+    R = [row[:] for row in H]
+    rotations = []
+    for j in range(k):
+        for i, (c, s) in enumerate(rotations):
+            R[i][j], R[i + 1][j] = c * R[i][j] + s * R[i + 1][j], -s * R[i][j] + c * R[i + 1][j]
+        r = ca.sqrt(R[j][j] ** 2 + R[j + 1][j] ** 2)
+        c = ca.if_else(r > 0, R[j][j] / ca.fmax(r, TINY), 1)
+        s = ca.if_else(r > 0, R[j + 1][j] / ca.fmax(r, TINY), 0)
+        rotations.append((c, s))
+        R[j][j], R[j + 1][j] = r, 0
+        g[j], g[j + 1] = c * g[j], -s * g[j]
+    y = [0] * k
+    for j in reversed(range(k)):
+        acc = g[j] - sum(R[j][i] * y[i] for i in range(j + 1, k))
+        y[j] = ca.if_else(ca.fabs(R[j][j]) > 0, acc / ca.if_else(ca.fabs(R[j][j]) > 0, R[j][j], 1), 0)
+    return y, ca.fabs(g[k])
+
+
+def _gaps(u: ca.MX, lbu: np.ndarray, ubu: np.ndarray) -> tuple[ca.MX, ca.MX, np.ndarray, np.ndarray]:
+    """(u − lb, ub − u, has_lb, has_ub) for u = vec U: 1 as the gap of an infinite bound, masked out by has_*."""
+    N = u.numel() // len(lbu)
+    has_lb, has_ub = np.tile(np.isfinite(lbu), N).astype(float), np.tile(np.isfinite(ubu), N).astype(float)
+    lb0, ub0 = np.where(has_lb > 0, np.tile(lbu, N), 0.0), np.where(has_ub > 0, np.tile(ubu, N), 0.0)
+    return has_lb * (u - lb0) + (1 - has_lb), has_ub * (ub0 - u) + (1 - has_ub), has_lb, has_ub
+
+
+def gmres_update(F_model: Callable[[ca.MX], ca.MX], u: ca.MX, F_prev: ca.MX, D: ca.MX, gamma: ca.MX,
+                 zeta_dt: ca.MX, h: ca.MX, lbu: np.ndarray, ubu: np.ndarray, k: int,
+                 fraction: float) -> tuple[ca.MX, ca.MX]:
+    """(u⁺, ‖GMRES residual‖): the update of u (module docstring) for the model residual ``F_model``.
+
+    ``fraction``: the fraction-to-boundary rule's share of a gap that a component may close.
+    """
+    n, nu = u.numel(), len(lbu)
+    lo, hi, has_lb, has_ub = _gaps(u, lbu, ubu)
+    grad_b = gamma * (has_ub / hi - has_lb / lo)  # −γ ∇(b1 + b2)
+    curv_b = gamma * (has_lb / lo**2 + has_ub / hi**2)
+    Fm0 = F_model(u)
+    b = -(Fm0 + grad_b) + (1 - zeta_dt) * ca.vertcat(F_prev[nu:], F_prev[n - nu:])
+    M = D + curv_b
+
+    def jvp(v: ca.MX) -> ca.MX:
+        w = v / M
+        size = ca.fmax(ca.norm_2(w), TINY)
+        return (F_model(u + (h / size) * w) - Fm0) * (size / h) + curv_b * w
+
+    V, H, beta = _arnoldi(jvp, b, k)
+    y, res = _least_squares(H, beta, k)
+    du = ca.mtimes(ca.horzcat(*V[:k]), ca.vertcat(*y)) / M
+    du = ca.fmin(ca.fmax(du, -(has_lb * fraction * lo + (1 - has_lb) * BIG)),
+                 has_ub * fraction * hi + (1 - has_ub) * BIG)
+    return u + du, res
+
+
+def continuation_update(ocp: OCP, k: int, fraction: float) -> ca.Function:
+    """(u, x̂, P, c, F_prev, D, γ, ζΔt, h) → OUTPUTS at u⁺: the whole C/GMRES(k) update (module docstring).
+
+    ``fraction``: the fraction-to-boundary rule's share of a gap that a component may close.
+    """
+    N, nu = ocp.N, ocp.nu
+    n = nu * N
+    model, full = sweeps(ocp)
+    u = ca.MX.sym("u", n)
+    x0, P, c = ca.MX.sym("x0", ocp.nx), ca.MX.sym("P", ocp.np_stage, N + 1), ca.MX.sym("c", len(ocp.objectives))
+    F_prev, D = ca.MX.sym("F_prev", n), ca.MX.sym("D", n)
+    gamma, zeta_dt, h = ca.MX.sym("gamma"), ca.MX.sym("zeta_dt"), ca.MX.sym("h")
+    lbu, ubu = np.asarray(ocp.lbu, float), np.asarray(ocp.ubu, float)
+    u_new, res = gmres_update(lambda v: model(v, x0, P, c), u, F_prev, D, gamma, zeta_dt, h, lbu, ubu, k, fraction)
+    Fm, Z, Lam, J = full(u_new, x0, P, c)
+    lo, hi, has_lb, has_ub = _gaps(u_new, lbu, ubu)
+    lam_u = gamma * (has_ub / hi - has_lb / lo)  # −γ ∇(b1 + b2) at u⁺, IPOPT's sign for the bound multipliers
+    F = Fm + lam_u
+    Phi = ca.dot(c, J) - gamma * ca.sum1(has_lb * ca.log(lo) + has_ub * ca.log(hi))
+    return ca.Function("cgmres_update", [u, x0, P, c, F_prev, D, gamma, zeta_dt, h],
+                       [u_new, F, Phi, Z, Lam, J, res, ca.norm_inf(F), lam_u],
+                       ["u", "x0", "P", "c", "F_prev", "D", "gamma", "zeta_dt", "h"], list(OUTPUTS))
