@@ -137,3 +137,16 @@ def test_theorem1_case1_nu_agrees_with_ipopt():
     assert case["lo_success"] and case["active"] and case["nu_source"] == "solver"
     assert case["nu"] == pytest.approx(ref["nu"], rel=1e-6)
     assert case["kkt_ws_at_lo"] <= 1e-6 and case["warm"]["success"] and case["warm"]["rel_dU"] <= 1e-6
+
+
+def test_closed_loop_paper_lo_matches_ipopt():
+    """Each LO stage 2 starts at the stage-1 minimiser (J_1 = δ − ε, the linearised bound degenerate)
+    with the previous stage 2's ν > 0. Passed on to qrqp, that ν held the inactive row active and the
+    QP stalled at a zero step from step 8 on (Search_Direction_Becomes_Too_Small, optimality error ~1e2)."""
+    pb = problem_for("paper-lo")
+    ref = run_closed_loop(pb, make_solver("ipopt", TIGHT), steps=12)
+    log = run_closed_loop(pb, make_solver("casadi-sqp", TIGHT), steps=12)
+    assert [r["status"] for r in log.rows[:-1] if not r["success"]] == []
+    assert all(r["stat_kkt"] <= 1e-6 for r in log.rows[:-1])
+    for key in ("x", "y"):
+        np.testing.assert_allclose(log.column(key), ref.column(key), rtol=0, atol=1e-6)

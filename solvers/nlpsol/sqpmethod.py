@@ -20,8 +20,10 @@ Success: "Solve_Succeeded" (tol_pr and tol_du met), or a stop on a tiny QP step
 error (IPOPT's, stat ``kkt``) is at most ``acceptable_tol``: sqpmethod also stops on a tiny step
 far from any solution, and dithers at a solution without meeting tol_du. The status is
 sqpmethod's own word either way. A warm start
-passes the previous multipliers (lam_x0, lam_g0). ``time_limit`` stops the SQP between
-iterations (an iteration callback): status ``timeout``.
+passes the previous multipliers (lam_x0, lam_g0); where it fails with a warm ν > 0 of an
+objective bound (4), the solve is repeated once from ν = 0 (:meth:`SqpMethodSolver.solve`).
+``time_limit`` stops the SQP between iterations (an iteration callback), both solves together:
+status ``timeout``.
 """
 
 from __future__ import annotations
@@ -29,20 +31,21 @@ from __future__ import annotations
 import ctypes
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
 from problems.errors import ScenarioError
-from problems.ocp import OCP
+from problems.ocp import OCP, Guess, Scalarization
 from problems.validate import choice, flag, integer, tolerance
 from solvers.nlpsol.build import NLP, OptimalityError, multiple_shooting
 from solvers.nlpsol.jit import compiled_nlpsol
 from solvers.nlpsol.solver import STATS, Built, NlpsolSolver
 from solvers.options import Options, option
 from solvers.registry import Backend, Capabilities, Stat, register
+from solvers.result import SolveResult
 
 QP_SOLVERS = ("qrqp", "hpipm")
 # sqpmethod's stops that count where its point is acceptable (optimality error ≤ acceptable_tol): a QP
@@ -107,6 +110,37 @@ class Deadline(ca.Callback):
 class SqpMethodSolver(NlpsolSolver):
     """sqpmethod with an exact Hessian; the QP solver picks the NLP's form."""
 
+    def __init__(self, name: str, options: Options) -> None:
+        super().__init__(name, options)
+        self._budget = self.options["time_limit"]  # the next solve's time limit: a retry gets what is left
+
+    def solve(self, ocp: OCP, x0: np.ndarray, P: np.ndarray, scal: Scalarization, guess: Guess) -> SolveResult:
+        """The solve; a failed warm start with objective-bound multipliers ν is repeated from ν = 0.
+
+        The LO stage 2 (20)-(22) starts at the stage-1 minimiser of J_1, where J_1 = δ − ε and ∇J_1
+        lies in the span of the gaps' gradients (3): the linearised bound (4) is degenerate there.
+        qrqp takes the previous stage 2's ν > 0 as that row active, its KKT matrix is singular and
+        it cycles at a zero step up to qp_max_iter: sqpmethod stops at the start point with
+        Search_Direction_Becomes_Too_Small (optimality error ~1e2). ν = 0 (the row inactive, as its
+        slack ε says) avoids that but loses ν∇²J_1 in the first Hessians and takes about four times
+        the SQP iterations where the warm ν works, so it is the fallback, not the rule. The result
+        is the second solve's, with both solves' time, iterations and timing statistics.
+        """
+        self._budget = self.options["time_limit"]
+        first = super().solve(ocp, x0, P, scal, guess)
+        if (first.success or first.status == "timeout" or not scal.bounds or not self._warm(guess)
+                or guess.nu is None or not np.any(guess.nu)):
+            return first
+        if self._budget > 0:
+            self._budget = max(self._budget - first.solve_time_s, 1e-9)
+        second = super().solve(ocp, x0, P, scal, replace(guess, nu=None))
+        second.solve_time_s += first.solve_time_s
+        second.iterations += first.iterations
+        for key in ("solver_s", "qp_s", "eval_s", "build_s"):
+            if key in first.stats and key in second.stats:
+                second.stats[key] += first.stats[key]
+        return second
+
     def _build(self, ocp: OCP, bounded: tuple[int, ...], warm: bool) -> tuple[ca.Function, NLP, tuple]:
         o = self.options
         structured = o["qp_solver"] == "hpipm"
@@ -142,7 +176,7 @@ class SqpMethodSolver(NlpsolSolver):
     def _prepare(self, built: Built, args: dict) -> float:
         deadline, _ = built.extra
         if deadline is not None:
-            deadline.deadline = time.perf_counter() + self.options["time_limit"]
+            deadline.deadline = time.perf_counter() + self._budget
         return built.nlp.scale_objective(args)
 
     def _report(self, built: Built, stats: dict, elapsed: float, sol: dict, args: dict) -> tuple[str, bool, dict]:
