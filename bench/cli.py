@@ -75,9 +75,10 @@ def _all() -> list[str]:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from bench.closed_loop import run_closed_loop, stderr_progress, write_run
+    from reports.read import MANIFEST_FILE, RUN_FILES
 
     scenario, problem, config, solver = _setup(args)
-    out = prepare_out(args.out, ("trajectory.csv", "summary.json", "path.csv", "run.json", "manifest.json"))
+    out = prepare_out(args.out, (*RUN_FILES, MANIFEST_FILE))
     print(f"simulating {scenario.name}: {scenario.formulation}, {scenario.conventions_name} conventions, "
           f"{scenario.steps} steps with {args.solver}", file=sys.stderr)
     log = run_closed_loop(problem, solver, progress=stderr_progress(scenario.name))

@@ -17,7 +17,7 @@ from bench.serialize import dumps, write_csv, write_json
 from problems.plant import Plant
 from problems.problem import MOMPCProblem, state_size
 from problems.scenario import Scenario
-from reports.read import RUN_FILES
+from reports.read import MANIFEST_FILE, RUN_FILES
 from solvers import Solver
 
 TRAJECTORY_COLUMNS = (
@@ -219,7 +219,6 @@ def stderr_progress(label: str, every: int = 20) -> Callable[[int, int, dict], N
     return report
 
 
-MANIFEST = "manifest.json"
 
 
 def run_key(meta: dict, record: dict | None) -> str:
@@ -238,7 +237,7 @@ def write_run(log: ClosedLoopLog, out_dir: str | FsPath, record: dict | None = N
     """
     out = FsPath(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    for name in (MANIFEST, *RUN_FILES):
+    for name in (MANIFEST_FILE, *RUN_FILES):
         (out / name).unlink(missing_ok=True)
     # The backend's own per-step numbers (stat_) and the controller's (ctrl_) follow the fixed columns.
     extra = sorted({k for row in log.rows for k in row if k.startswith(("stat_", "ctrl_"))})
@@ -255,5 +254,5 @@ def write_run(log: ClosedLoopLog, out_dir: str | FsPath, record: dict | None = N
     key = run_key(meta, record)
     write_json(out / "run.json", {"label": label, **meta, "backend_record": record, "run_key": key})
     files = {name: hashlib.sha256((out / name).read_bytes()).hexdigest() for name in RUN_FILES}
-    write_json(out / MANIFEST, {"run_key": key, "files": files, "complete": True})
+    write_json(out / MANIFEST_FILE, {"run_key": key, "files": files, "complete": True})
     return summary

@@ -19,7 +19,8 @@ The closed loops are a study (bench/study): the same runner, store, resume and r
     environment.json           machine, versions, commit, date
 
 Timing: every configuration's closed loop is repeated (``repeats``, default 3), the repetitions
-interleaved across configurations (repeat-major order), one run at a time by default
+interleaved across configurations (repeat-major order; a backend with ``compare_steps``, too slow
+for the whole run, runs that many steps once and has no solve study, scaling or Theorem 1 cases), one run at a time by default
 (``workers = 1``); the report gives the median over the repeats with its spread and the first
 (cold) step apart. The reference closed loop (the reference configuration, IPOPT at tol 1e-10)
 runs once per scenario and is the yardstick of "the same answer".
@@ -76,7 +77,7 @@ def default_configs() -> list[Configuration]:
     return configurations() + slow
 
 
-def _closed_loop_only(config: Configuration) -> bool:
+def _steps_only(config: Configuration) -> bool:
     """A backend run for a few closed-loop steps (compare_steps): no solve study, scaling or Theorem 1 cases."""
     return bool(config.backend.compare_steps)
 
@@ -95,9 +96,10 @@ def compare_runs(scenarios: tuple[str, ...], configs: list[Configuration], steps
 
     def steps_of(point: ScenarioPoint, config: Configuration) -> int:
         sc = load_builtin(point.family)
+        slow = config.backend.compare_steps
         if steps is not None:
-            return steps
-        return config.backend.compare_steps or sc.steps
+            return min(steps, slow) if slow else steps
+        return slow or sc.steps
 
     ref = reference()
     has_ref = any(c.label == ref.label and c.options in ({}, dict(ref.options)) for c in configs)
@@ -107,7 +109,7 @@ def compare_runs(scenarios: tuple[str, ...], configs: list[Configuration], steps
     for r in range(repeats):
         for p in points:
             for c in configs:
-                if r and _closed_loop_only(c):
+                if r and _steps_only(c):
                     continue  # seconds per step: timed once, not repeated
                 role = "reference" if c.label == ref.label else "study"
                 runs.append(make_run(p, c.label, {}, steps_of(p, c), time_limit_s, r, role=role))
@@ -183,8 +185,8 @@ def compare(out: Path, scenarios: tuple[str, ...] = DEFAULT_SCENARIOS, configs: 
                      steps=steps, time_limit_s=DEFAULT_TIME_LIMIT_S, repeats=repeats, seed=0, options={}, families=[],
                      source={"compare": {"scenarios": list(scenarios), "solvers": [c.label for c in configs],
                                          "steps": steps, "repeats": repeats}})
-    progress(f"closed loops: {len(runs)} runs ({len(configs)} configurations × {len(scenarios)} scenarios × "
-             f"{repeats} repeats, and the reference closed loop of each scenario)")
+    progress(f"closed loops: {len(runs)} runs ({len(configs)} configurations × {len(scenarios)} scenarios, "
+             f"{repeats} repeats (1 for the slow ones), and the reference closed loop of each scenario)")
     outcome = run_study(spec, folder, workers=workers, dask=dask, fresh=fresh, extra_runs=runs,
                         progress=show_progress)
     problems = {name: build_problem(load_builtin(name)) for name in scenarios}
@@ -211,10 +213,10 @@ def compare(out: Path, scenarios: tuple[str, ...] = DEFAULT_SCENARIOS, configs: 
 
 def _extras(results: Path, folder: Path, outcome: StudyOutcome, configs, problems, scenarios, horizons, theorem,
             progress, start) -> None:
-    skipped = [c.label for c in configs if _closed_loop_only(c)]
+    skipped = [c.label for c in configs if _steps_only(c)]
     if skipped:
         progress(f"{', '.join(skipped)}: closed loops only (seconds per solve), no solve study, scaling or Theorem 1")
-    configs = [c for c in configs if not _closed_loop_only(c)]
+    configs = [c for c in configs if not _steps_only(c)]
     solves: list[dict] = []
     scaling: list[dict] = []
     for name in scenarios:

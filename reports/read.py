@@ -23,7 +23,8 @@ Public API (``bench`` uses it too; formats in docs/formats.md and docs/validatio
 * Schemas: :data:`TRAJECTORY`, :data:`PATH`, :data:`SOLVES`, :data:`SCALING`, :data:`PARETO`,
   :data:`CLAIMS`, :data:`EXPERIMENTS` (CSV); :data:`RUN` (with :data:`BACKEND_RECORD` and
   :data:`VEHICLE`), :data:`SUMMARY`, :data:`ENVIRONMENT`, :data:`BENCHMARK`,
-  :data:`THEOREM1` (JSON). ``schema.requiring(*names)`` gives a copy with more required
+  :data:`THEOREM1`, :data:`MANIFEST` (JSON; a run directory's :data:`RUN_FILES`
+  and :data:`MANIFEST_FILE`). ``schema.requiring(*names)`` gives a copy with more required
   columns or keys.
 
 Example::
@@ -210,6 +211,7 @@ SUMMARY = ObjectSchema("summary.json", {
 # A run directory's manifest, written last by the run's writer: the run key (also in run.json) and the
 # sha256 of each of RUN_FILES. A directory is read only when its manifest is complete and matches.
 RUN_FILES = ("trajectory.csv", "summary.json", "path.csv", "run.json")
+MANIFEST_FILE = "manifest.json"
 MANIFEST = ObjectSchema("manifest.json", {
     "run_key": _req("string"), "files": _req(MapOf("string")), "complete": _req("boolean"),
 })

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from reports.read import (MANIFEST, PATH, RUN, RUN_FILES, SUMMARY, TRAJECTORY, ResultFileError, read_json,
+from reports.read import (MANIFEST, MANIFEST_FILE, PATH, RUN, RUN_FILES, SUMMARY, TRAJECTORY, ResultFileError, read_json,
                           read_table, true_mask)
 
 
@@ -76,7 +76,7 @@ class Run:
 
 
 def _manifest(run_dir: Path) -> dict:
-    file = run_dir / "manifest.json"
+    file = run_dir / MANIFEST_FILE
     if not file.exists():
         raise ResultFileError(file, "file", "missing: the run did not finish, or was written before run "
                                             "directories had manifests (run it again)")
@@ -91,11 +91,11 @@ def _check_files(run_dir: Path, manifest: dict, meta: dict) -> None:
     for name in RUN_FILES:
         expected = manifest["files"].get(name)
         if expected is None:
-            raise ResultFileError(run_dir / "manifest.json", f"files.{name}", "missing")
+            raise ResultFileError(run_dir / MANIFEST_FILE, f"files.{name}", "missing")
         if hashlib.sha256((run_dir / name).read_bytes()).hexdigest() != expected:
             raise ResultFileError(run_dir / name, "sha256", "differs from the manifest's: the file changed after "
                                                           "the run, or belongs to another run")
-    if meta.get("run_key") != manifest["run_key"]:
+    if meta.get("run_key") != manifest["run_key"]:  # a second check, should a forger rehash run.json
         raise ResultFileError(run_dir / "run.json", "run_key",
                               f"{meta.get('run_key')!r} is not the manifest's {manifest['run_key']!r}")
 

@@ -153,14 +153,14 @@ def _cut_inside_last_cell(run: Path, keep_rows: int) -> None:
 
 
 def test_trajectory_cut_mid_row(tmp_path, capsys):
-    """a `trajectory.csv` cut mid-row, read as 2 steps while `summary.json` says 10 (the manifest as written)."""
+    """a `trajectory.csv` cut mid-row, read as 2 steps while `summary.json` says 5 (the manifest as written)."""
     src = write_results(tmp_path / "in")
     _cut_inside_last_cell(_run_dir(src), 2)
     _report_refused(capsys, tmp_path, src, "trajectory.csv: rows: 2, but summary.json says 5 steps")
 
 
 def test_trajectory_cut_mid_row_with_a_matching_manifest(tmp_path):
-    """a `trajectory.csv` cut mid-row, read as 2 steps while `summary.json` says 10 (a manifest that matches the cut).
+    """a `trajectory.csv` cut mid-row, read as 2 steps while `summary.json` says 5 (a manifest that matches the cut).
 
     Read with the report's loader, not rendered: while the bug stands the whole report would be drawn.
     """

@@ -128,6 +128,7 @@ def test_condensed_solvers_solve_the_sparse_qp(subproblems, which, kind):
         cond = make_qp(kind, s, 1e-10, 500, "condensed")
         ref = sol if kind == "piqp" else make_qp(kind, s, 1e-10, 500, "sparse").solve(data)
         c = cond.solve(data)
+        assert cond._sparse is None  # solved in the condensed form, not by the sparse retry
         if not ref.success and "INFEASIBLE" in ref.status.upper():  # the terminal set out of the linearised reach
             assert not c.success and "INFEASIBLE" in c.status.upper(), c.status
             continue

@@ -17,12 +17,10 @@ from typing import Any, Sequence
 import pandas as pd
 
 from reports.read import (
-    BENCHMARK, ENVIRONMENT, PARETO, SCALING, SOLVES, THEOREM1, ResultFileError, check_object, read_json, read_jsonl,
-    read_table,
+    BENCHMARK, ENVIRONMENT, MANIFEST_FILE, PARETO, RUN_FILES, SCALING, SOLVES, THEOREM1, ResultFileError, check_object,
+    read_json, read_jsonl, read_table,
 )
 from reports.runs import Run, load_run
-
-RUN_FILES = ("run.json", "trajectory.csv", "summary.json", "path.csv")
 
 
 @dataclass
@@ -97,7 +95,7 @@ def _add_file(res: Results, file: Path, explicit: bool) -> None:
         cases = read_jsonl(file, THEOREM1)
         if cases:
             res.theorem1 = _concat(res.theorem1, pd.DataFrame(cases))
-    elif name.endswith(".json") and name not in RUN_FILES:
+    elif name.endswith(".json") and name not in (*RUN_FILES, MANIFEST_FILE):
         _add_json(res, file, explicit)
     elif explicit:
         raise ResultFileError(file, "file", "not a result file this report reads")
@@ -117,7 +115,7 @@ def load_results(paths: Sequence[str | Path]) -> Results:
     for p in map(Path, paths):
         if not p.exists():
             raise ResultFileError(p, "path", "does not exist")
-        if p.is_file() and p.name not in RUN_FILES:
+        if p.is_file() and p.name not in (*RUN_FILES, MANIFEST_FILE):
             _add_file(res, p, explicit=True)
         else:
             _add_directory(res, p.parent if p.is_file() else p)

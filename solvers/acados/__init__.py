@@ -125,7 +125,7 @@ class AcadosRTIOptions(AcadosOptions):
     regularize: str = option("NO_REGULARIZE", lambda k, v: choice(k, v, REGULARIZATIONS),
                              "regularize_method (Gauss-Newton needs none)")
     globalization: str = option("FIXED_STEP", lambda k, v: choice(k, v, GLOBALIZATIONS), "the full RTI step")
-    fallback: str = option("NONE", lambda k, v: choice(k, v, FALLBACKS), "none: one QP per call")
+    fallback: str = option("NONE", lambda k, v: choice(k, v, ("NONE",)), "none: one QP per call (RTI has no fallback)")
 
 
 def _sqp(name: str, options: AcadosOptions):

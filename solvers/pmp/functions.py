@@ -1,4 +1,4 @@
-"""The compiled sweeps of the PMP backends, one call each: H_ω(U) and its Jacobian, Φ(U), Z, λ.
+"""The compiled sweeps of the PMP backends, one call each: H_ω(U), Φ(U), Z, λ, and the stage blocks of Φ's Hessian.
 
 States by the forward sweep (17a) from z_0 = x̂ (17d); costates by the exact discrete
 adjoint of h from λ_N = ∇E(z_N) (17c); stationarity H_ω,k = ∇_u ℓ_k + (∂h/∂u)ᵀ λ_{k+1}

@@ -118,8 +118,9 @@ def _forward_stage(nx: int, nu: int, m: int) -> ca.Function:
 
 
 def riccati_solve(Hzz: ca.MX, Hzu: ca.MX, Huu: ca.MX, A: ca.MX, B: ca.MX, Ezz: ca.MX, R: ca.MX,
-                  N: int, m: int) -> tuple[ca.MX, ca.MX]:
-    """(D, ratio): the steps (∇²Φ + E) D = −R and the smallest pivot ratio, as MX expressions.
+                  N: int, m: int) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
+    """(D, ratio, K, DZ): the steps (∇²Φ + E) D = −R, the smallest pivot ratio, the feedback gains and the
+    state steps of the rollout, as MX expressions.
 
     The blocks side by side per stage (H_zz: nx × nx·N, …), R (nu × m·N): stage k's m right-hand sides in
     columns k·m … k·m + m − 1, as D.

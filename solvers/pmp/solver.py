@@ -95,15 +95,15 @@ class PMPSolver:
         if self.options.time_limit > 0:
             theta.deadline = start + self.options.time_limit
         U = fun.push_inside(data[4].T)
-        continuation = self.method == "cgmres" and not bounded
-        memory = self._memory(ocp) if continuation else {}
+        continuing = self.method == "cgmres" and not bounded
+        memory = self._memory(ocp) if continuing else {}
         kept = memory.pop(bounded, None)
-        if continuation and kept is not None and guess.lam_dyn is not None:
+        if continuing and kept is not None and guess.lam_dyn is not None:
             out = self._update(ocp, U, theta, *kept)
         else:
             # Newton's own tolerance scale, kept for the continuation's drift rule
-            scale = max(1.0, float(np.max(np.abs(fun.gradient(U, theta))))) if continuation else 1.0
-            out = self._converge(fun, U, theta, guess, continuation)
+            scale = max(1.0, float(np.max(np.abs(fun.gradient(U, theta))))) if continuing else 1.0
+            out = self._converge(fun, U, theta, guess, continuing)
             out.scale = scale
         finite = bool(np.all(np.isfinite(out.F)) and np.all(np.isfinite(out.Z)) and np.isfinite(out.Phi))
         if out.ok and not (finite and fun.strictly_inside(out.U)):
@@ -116,7 +116,7 @@ class PMPSolver:
                 out.ok = False
                 out.status = (f"continuation drift: ‖H_ω‖∞ = {float(np.max(np.abs(out.F))):.2e} > "
                               f"{CONTINUATION_STATIONARITY:g}·{out.scale:.3g}")
-        if out.ok and continuation:
+        if out.ok and continuing:
             memory[bounded] = (out.F, out.D, out.scale)
         out.stats.update({"stationarity": float(np.max(np.abs(out.F))) if finite else float("nan"),
                           "gamma": self.options.gamma})
@@ -131,7 +131,7 @@ class PMPSolver:
         return _Outcome(r.U, r.F, r.Phi, r.Z, r.Lam, r.J, "continuation step", 1, True, D,
                         {"gmres_iterations": float(step.krylov_dim), "gmres_residual": r.gmres_residual}, scale)
 
-    def _converge(self, fun: Functions, U: np.ndarray, theta: Theta, guess: Guess, continuation: bool) -> _Outcome:
+    def _converge(self, fun: Functions, U: np.ndarray, theta: Theta, guess: Guess, continuing: bool) -> _Outcome:
         """Newton to convergence (with the AL loop for objective bounds); C/GMRES's first call too."""
         gamma = self.options.gamma
         if fun.bounded:
@@ -139,7 +139,7 @@ class PMPSolver:
         else:
             U, status, iters, ok = newton_homotopy(fun, U, theta, self.options, cold=guess.lam_dyn is None)
         D = None
-        if continuation and ok:
+        if continuing and ok:
             # The preconditioner's model curvature: the diagonal of the Jacobian at this solution
             # less the barrier's, floored, kept per stage and input for the following updates.
             D = np.abs(fun.model_curvature(U, theta, gamma).ravel(order="F"))
