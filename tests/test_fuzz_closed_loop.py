@@ -2,7 +2,8 @@
 
 Nothing may raise, every step has a status, the applied inputs stay within their bounds
 and the run's files are written. The counts per backend and status are printed (-s).
-MOMPC_FUZZ_CASES sets the number of cases (default 100; bench/test_fuzz.py runs 1000), and
+MOMPC_FUZZ_CASES sets the number of cases (default 60, about 3.5 s each on 2 cores: what the suite's
+15 minutes leave; bench/test_fuzz.py runs 1000), and
 MOMPC_FUZZ_COUNTS a CSV file that receives the counts (label, status, count).
 """
 
@@ -22,7 +23,7 @@ from problems.build import build_problem
 from problems.scenario import parse_scenario
 from solvers import configurations
 
-CASES = int(os.environ.get("MOMPC_FUZZ_CASES", "100"))
+CASES = int(os.environ.get("MOMPC_FUZZ_CASES", "60"))
 STEPS = 30
 # Backends that generate and compile code per problem structure (seconds each) would spend the run building.
 LABELS = [c.label for c in configurations() if c.backend.build_s < 5.0 and c.backend.compare_steps is None]
@@ -63,7 +64,10 @@ def scenarios(draw):
 def test_fuzzed_closed_loops(tmp_path_factory, spec, which):
     config = configurations([LABELS[which]])[0]
     problem = build_problem(parse_scenario(spec, name="fuzz"))
-    log = run_closed_loop(problem, config.make(), steps=STEPS)
+    # Each case is a new problem structure: compiling it to C (jit) would cost seconds a case and test the
+    # compiler, not the algorithm; the same functions run in CasADi's virtual machine instead.
+    log = run_closed_loop(problem, config.make({"jit": False} if config.backend.options.has("jit") else {}),
+                          steps=STEPS)
     out = tmp_path_factory.mktemp("run")
     summary = write_run(log, out, config.record())
     applied = log.rows[:-1]
