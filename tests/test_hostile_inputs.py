@@ -20,22 +20,13 @@ import pytest
 
 from bench.cli import main
 from tests.report_fixtures import seal, write_results
+from tests.test_reliability import BASE
 
 PNG_END = b"IEND\xaeB`\x82"  # the last chunk of every complete PNG file
 
-SCENARIO = """
-[path]
-type = "line"
-[mpc]
-horizon = 5
-[initial]
-state = [0.0, 0.5, 0.0, 0.0, 0.0, 0.0]
-[sim]
-duration = 0.5
-"""
 
 
-def _scenario(tmp_path: Path, body: str = SCENARIO, name: str = "s.toml") -> str:
+def _scenario(tmp_path: Path, body: str = BASE, name: str = "s.toml") -> str:
     path = tmp_path / name
     path.write_text(body)
     return str(path)
@@ -213,7 +204,7 @@ def test_out_empty_is_an_error(tmp_path, capsys, monkeypatch, argv):
 
 def test_initial_surge_1e6_in_simulate(tmp_path, capsys):
     """an initial surge of 1e6 m/s, which gives a 3-row `trajectory.csv` ending in `-inf`."""
-    fast = _scenario(tmp_path, SCENARIO.replace("[0.0, 0.5, 0.0, 0.0, 0.0, 0.0]", "[0, 0.5, 0, 1e6, 0, 0]"))
+    fast = _scenario(tmp_path, BASE.replace("[0.0, 0.5, 0.0, 0.0, 0.0, 0.0]", "[0, 0.5, 0, 1e6, 0, 0]"))
     out = tmp_path / "o"
     _refused(capsys, ["simulate", fast, "--out", str(out)], "error: initial.state: u = 1e+06 m/s")
     assert not out.exists()
@@ -317,7 +308,7 @@ def test_a_killed_run_in_a_reused_directory(tmp_path, capsys, monkeypatch):
         write_json(path, value)
 
     monkeypatch.setattr(bench.closed_loop, "write_json", killed_at_summary)
-    other = _scenario(tmp_path, SCENARIO.replace("duration = 0.5", "duration = 0.3"), "other.toml")
+    other = _scenario(tmp_path, BASE.replace("duration = 0.5", "duration = 0.3"), "other.toml")
     assert main(["simulate", other, "--out", str(out)]) == 130
     capsys.readouterr()
     _refused(capsys, ["report", str(out), "--out", str(tmp_path / "r1")], "error: RESULTS: ", str(out))
@@ -349,7 +340,7 @@ def test_cgmres_20_m_off_the_path_heading_reversed(tmp_path, capsys):
 def test_initial_velocities_10_5_3(tmp_path, capsys):
     """With a plant state that diverges (initial velocities 10, 5, 3), runs stop early with `-inf` rows, and the
     command exits 0."""
-    fast = _scenario(tmp_path, SCENARIO.replace("[0.0, 0.5, 0.0, 0.0, 0.0, 0.0]", "[0, 0.5, 0, 10, 5, 3]"))
+    fast = _scenario(tmp_path, BASE.replace("[0.0, 0.5, 0.0, 0.0, 0.0, 0.0]", "[0, 0.5, 0, 10, 5, 3]"))
     out = tmp_path / "o"
     _refused(capsys, ["simulate", fast, "--out", str(out)], "error: initial.state: u = 10 m/s")
     assert not out.exists()

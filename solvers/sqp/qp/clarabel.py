@@ -107,9 +107,9 @@ class ClarabelQP:
             solver.update(P=P, q=q, A=A, b=b)
         return solver.solve()
 
-    def solve(self, data: QPData) -> QPSolution:
-        s, clock = self.s, Timer()
-        P, q, A, b = self._values(data)
+    def _solve_values(self, P, q, A, b):
+        """Clarabel on the QP's values, with its two retries: (result, status)."""
+        s = self.s
         r = self._run("_solver", self.settings, P, q, A, b)
         status = str(r.status)
         if status != "Solved" and self._solved_once:
@@ -127,6 +127,12 @@ class ClarabelQP:
             # 100 subproblems of one cold LO stage 1): the same QP with Clarabel's default regularisation.
             r = self._run("_robust", _settings(self._clarabel, s, self.tol, self.max_iter, accurate=False), P, q, A, b)
             status = str(r.status)
+        return r, status
+
+    def solve(self, data: QPData) -> QPSolution:
+        s, clock = self.s, Timer()
+        P, q, A, b = self._values(data)
+        r, status = self._solve_values(P, q, A, b)
         x, z = np.array(r.x), np.array(r.z)
         lam_b = np.zeros(s.n)
         nb = s.n_eq

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from solvers.sqp.qp.clarabel import RETRY, ClarabelQP, _settings
+from solvers.sqp.qp.clarabel import ClarabelQP, _settings
 from solvers.sqp.qp.pattern import Pattern, QPData, QPSolution, QPStructure, Timer, dense_block
 from solvers.sqp.qp.piqp import configure
 
@@ -273,21 +273,13 @@ class CondensedClarabelQP(_Fallback):
         return c["H"].ravel()[self._pidx], c["q"], np.concatenate(parts)[self._A.perm], np.concatenate(bparts)
 
     _run = ClarabelQP._run
+    _solve_values = ClarabelQP._solve_values
 
     def solve(self, data: QPData) -> QPSolution:
         s, clock = self.s, Timer()
         c = self.cond.condense(data)
         P, q, A, b = self._values(c, data)
-        r = self._run("_solver", self.settings, P, q, A, b)
-        status = str(r.status)
-        if status != "Solved" and self._solved_once:  # stale equilibration: see ClarabelQP.solve
-            self._solver = None
-            r = self._run("_solver", self.settings, P, q, A, b)
-            status = str(r.status)
-        self._solved_once = True
-        if status in RETRY and not s.cone_sizes:
-            r = self._run("_robust", _settings(self._clarabel, s, self.tol, self.max_iter, accurate=False), P, q, A, b)
-            status = str(r.status)
+        r, status = self._solve_values(P, q, A, b)
         du, z = np.array(r.x), np.array(r.z)
         lam_u = np.zeros(self.cond.nU)
         nf = self.cond.n_fixed
