@@ -136,10 +136,12 @@ def scaling_study(problem: MOMPCProblem, configs: Iterable[Configuration], horiz
                   budget_s: float = 60.0) -> list[dict]:
     """Rows of SCALING_COLUMNS: warm closed-loop step times over the horizon N.
 
-    A configuration is not run at the next N when its run at this N (wall time, building
-    and compiling included), scaled by the cube of the ratio of the horizons (a dense
-    factorisation's growth), would exceed ``budget_s``; its row says so. The study stays
-    bounded when a method scales badly.
+    A configuration is not run at the next N when its run at this N, projected, would exceed
+    ``budget_s``; its row says so. The projection scales the warm steps' solve time by the cube
+    of the ratio of the horizons (a dense factorisation's growth) and the rest of the wall time
+    (building, code generation and compilation, mostly in the first step) by the ratio itself:
+    a solver whose C code takes seconds to generate is not taken for one that scales badly.
+    The study stays bounded when a method does.
     """
     rows = []
     over: dict[str, str] = {}
@@ -160,10 +162,15 @@ def scaling_study(problem: MOMPCProblem, configs: Iterable[Configuration], horiz
                 rows.append({**row, "steps": 0, "failed_steps": steps, "status": f"error: {exc}".splitlines()[0]})
                 continue
             wall = time.perf_counter() - started
+            warm_s = float(sum(r["solve_time_s"] for r in log.rows[1:-1]))
             later = [n for n in horizons if n > N]
-            if later and wall * (later[0] / N) ** 3 > budget_s:
-                over[config.label] = (f"not run: {wall:.1f} s at N = {N}, projected over the {budget_s:g} s budget "
-                                      f"at N = {later[0]} (growth as N³)")
+            if later:
+                ratio = later[0] / N
+                projected = warm_s * ratio**3 + (wall - warm_s) * ratio
+                if projected > budget_s:
+                    over[config.label] = (f"not run: {warm_s:.1f} s of warm steps and {wall - warm_s:.1f} s of "
+                                          f"building at N = {N}, projected {projected:.0f} s at N = {later[0]} "
+                                          f"(solves as N³, building as N), over the {budget_s:g} s budget")
             applied = log.rows[warmup:-1]
             times = np.array([r["solve_time_s"] for r in applied], dtype=float)
             rows.append({

@@ -62,3 +62,47 @@ def test_the_default_comparison_includes_the_slow_backends_for_their_stated_step
         assert per_label[c.label] == 1
         assert all(r.steps == c.backend.compare_steps for r in runs if r.label == c.label)
     assert per_label[fast] == 3
+
+
+class _Slow:
+    """A configuration whose solver spends ``build_s`` once (its first solve) and ``step_s`` on every solve."""
+
+    def __init__(self, label: str, build_s: float, step_s: float) -> None:
+        self.label, self.solver, self.build_s, self.step_s = label, "ipopt", build_s, step_s
+
+    def make(self):
+        import time
+
+        from solvers import make_solver
+
+        inner, cfg = make_solver("ipopt"), self
+
+        class Solver:
+            name = "ipopt"
+
+            def __init__(self) -> None:
+                self.first = True
+
+            def solve(self, *args):
+                extra = cfg.step_s + (cfg.build_s if self.first else 0.0)
+                self.first = False
+                time.sleep(extra)
+                result = inner.solve(*args)
+                result.solve_time_s += extra
+                return result
+
+        return Solver()
+
+
+def test_the_scaling_budget_projects_building_apart_from_solving():
+    """Two seconds of building (acados' code generation) do not stop a fast solver at the next N; slow solves do."""
+    from bench.studies import scaling_study
+    from problems.build import build_problem
+    from problems.scenario import load_builtin
+
+    pb = build_problem(load_builtin("paper-ws"))
+    configs = [_Slow("builds-slowly", 2.0, 0.0), _Slow("solves-slowly", 0.0, 1.0)]
+    rows = scaling_study(pb, configs, horizons=(5, 10), steps=3, warmup=1, budget_s=10.0)
+    at10 = {r["solver"]: r for r in rows if r["horizon"] == 10}
+    assert at10["builds-slowly"]["status"] == "" and at10["builds-slowly"]["steps"] == 2
+    assert at10["solves-slowly"]["status"].startswith("not run: 2.0 s of warm steps")
