@@ -303,3 +303,38 @@ def test_clarabel_rebuilds_on_stale_equilibration():
     r = solver.solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)
     assert r.status == "converged", r.status
     assert sum(sol.status == "AlmostSolved" for _, _, sol in solver.capture) <= 3
+
+
+# 5 m from the sinusoid's start, at rest, heading along it (a generated 'initial' scenario of the standard test
+# set): one full Gauss-Newton step predicts states out of the linearisation's reach, and without the rollout
+# the defects grew to 1e227 in four steps, after which every RTI QP failed (196 of 200 steps).
+FAR_START = (-3.5355339059327373, 3.5355339059327378, 0.7853981633974483, 0.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize("qp", ["clarabel", "piqp"])
+def test_rti_from_far_off_the_path_rolls_its_plan_out_and_does_not_diverge(qp):
+    from bench.closed_loop import run_closed_loop
+
+    pb = problem_for("paper-ws", initial_state=FAR_START)
+    t = run_closed_loop(pb, make_solver(f"sqp-{qp}-rti"), steps=40).table().iloc[:-1]
+    assert t.success.all(), t.status[~t.success.astype(bool)].tolist()
+    assert t.stat_rti_rollouts.sum() >= 1
+    assert np.hypot(*(t[["x", "y"]].iloc[-1] - t[["x", "y"]].iloc[0])) > 1.0  # it moved toward the path
+
+
+@pytest.mark.parametrize("name", ["paper-ws", "paper-lo", "authors-ws"])
+def test_rti_rollout_leaves_the_paper_scenarios_alone(name):
+    """On the scenarios RTI was built for, the defects stay below RTI_MAX_DEFECT: plain RTI, step for step."""
+    from bench.closed_loop import run_closed_loop
+
+    t = run_closed_loop(problem_for(name), make_solver("sqp-piqp-rti"), steps=40).table().iloc[:-1]
+    assert t.success.all() and t.stat_rti_rollouts.sum() == 0
+
+
+def test_rti_takes_the_elastic_step_where_its_qp_is_infeasible():
+    """paper-lo's second LO stage 2 has no feasible linearised cone with Clarabel (measured: PrimalInfeasible)."""
+    from bench.closed_loop import run_closed_loop
+
+    t = run_closed_loop(problem_for("paper-lo"), make_solver("sqp-clarabel-rti"), steps=5).table().iloc[:-1]
+    assert t.success.all(), t.status.tolist()
+    assert t.stat_elastic_qps.sum() >= 1

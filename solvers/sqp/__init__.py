@@ -24,7 +24,9 @@ the QP solver could not solve) is replaced by its elastic form (Sℓ1QP, solvers
 ℓ1-penalised slacks on the dynamics rows and the objective bounds) until its slacks vanish; an
 elastic step moves the iterate only (its multipliers are the penalty's). Termination on the KKT residual,
 scaled like IPOPT's (tol, default 1e-8). Mode "rti": one Gauss-Newton QP from the guess (the
-shifted previous solution), full step.
+shifted previous solution), full step (the elastic QP's where the QP has no feasible point); a step that leaves dynamics defects above loop.RTI_MAX_DEFECT
+keeps its inputs and takes its states from their rollout (stat ``rti_rollouts``), which stops RTI's
+divergence from starts far off the path.
 
 The subproblem is solved as it is (sparse) or condensed onto the input steps (qp_form; dense, N·nu
 variables, solvers/sqp/qp/condensed.py), which pays at short horizons.
@@ -82,6 +84,9 @@ STATS = {
     "kkt": Stat("-", "KKT residual at the returned iterate, scaled as IPOPT's"),
     "build_s": Stat("s", "time building functions and QP patterns (first solve of a problem only)"),
     "convexified_stages": Stat("-", "iterations whose Hessian needed a change to be convex"),
+    "elastic_qps": Stat("-", "subproblems solved in their elastic form (no feasible point, or the QP solver failed)"),
+    "rti_rollouts": Stat("-", "RTI: 1 where the step's dynamics defects exceeded loop.RTI_MAX_DEFECT and its "
+                              "states were replaced by the rollout of its inputs"),
 }
 RTI = Variant("rti", {"mode": "rti"}, closed_loop_only=True,
               approximate="one Gauss-Newton QP per step from the shifted plan: not a converged solve")

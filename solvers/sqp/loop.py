@@ -31,6 +31,13 @@ if TYPE_CHECKING:
 
 ELASTIC_MU = 100.0  # the elastic penalty μ relative to max(1, ‖∇f‖∞)
 ELASTIC_SLACK = 1e-9  # linearised infeasibility Σ slacks below which the next subproblem is the plain QP
+# RTI: a step whose new iterate has a dynamics defect above this (in the states' own units: m, rad, m/s,
+# rad/s) has its states replaced by the rollout of its inputs from x̂. One full Gauss-Newton step from far
+# off the path predicts states the linearisation cannot reach; shifted and linearised again, the defects
+# grew 18 → 70 → 6e6 → 2e227 in four steps, after which every QP failed (measured on a 5 m offset start:
+# 196 of 200 steps, and the same with acados' RTI). The rollout keeps the step's inputs and makes the plan
+# consistent. A defect of 1 is far above what RTI leaves on the paper's scenarios, so there RTI is unchanged.
+RTI_MAX_DEFECT = 1.0
 ACTIVE_GAP = 1e-7  # a bound within this (relative to max(1, |bound|)) of w counts as active in the convexification
 
 
@@ -58,6 +65,7 @@ class Iteration:
         self.use_cone = bool(cones)
         self.qp_kind = qp_kind
         self.elastic, self.elastic_mu, self.elastic_slack, self.n_elastic = False, 0.0, 0.0, 0
+        self.n_rollout = 0
         self.t_eval = self.t_qp = self.t_conv = 0.0
         self.deadline = time.perf_counter() + options.time_limit if options.time_limit > 0 else np.inf
         self._start(guess)
@@ -198,8 +206,9 @@ class Iteration:
             qp_data, Ps, _ = self._assemble(-self.ev.g, mirror=True)
             sol = qp.solve(qp_data)
             self.t_qp += sol.time_s
-        if not sol.success and not self.rti:
-            # No feasible point of the linearisation (or the solver could not find one): the elastic QP.
+        if not sol.success:
+            # No feasible point of the linearisation (or the solver could not find one): the elastic QP
+            # (in RTI too: its one step then minimises the linearised violation, rather than none at all).
             elastic = self._solve_elastic()
             if elastic is not None:
                 return elastic, None
@@ -299,10 +308,22 @@ class Iteration:
         self.nu = np.maximum(self.nu + alpha * (nu - self.nu), 0.0)
 
     def _finish_rti(self) -> None:
-        """RTI: the objectives and the KKT residual at the new iterate, without a Hessian."""
+        """RTI: the objectives and the KKT residual at the new iterate, without a Hessian.
+
+        Where the step leaves dynamics defects above RTI_MAX_DEFECT, the iterate's states are replaced
+        by the rollout of its inputs from x̂ (``rti_rollouts``): see RTI_MAX_DEFECT.
+        """
         data = self.data
+        model = data.model
         t0 = time.perf_counter()
-        self.ev = data.model.evaluate(self.w, data.x0, data.P, self.lam, self.se, self.sg, hessian=False)
+        self.ev = model.evaluate(self.w, data.x0, data.P, self.lam, self.se, self.sg, hessian=False)
+        if not np.max(np.abs(self.ev.g[1:])) <= RTI_MAX_DEFECT:
+            Z = model.rollout(data.x0, self.w[model.iu])
+            if np.all(np.isfinite(Z)):
+                self.w[model.iz] = Z
+                self.lam = np.zeros_like(self.lam)  # the old ones belong to the discarded states
+                self.n_rollout += 1
+                self.ev = model.evaluate(self.w, data.x0, data.P, self.lam, self.se, self.sg, hessian=False)
         self.t_eval += time.perf_counter() - t0
         self.kkt = kkt_residual(data, self.ev, self.w, self.lam, self.lam_b, self.nu, self.scale)
         finite = np.all(np.isfinite(self.w)) and np.all(np.isfinite(self.ev.J))

@@ -107,6 +107,16 @@ def _values_function(ocp: OCP, jit: bool) -> Compiled:
     return Compiled("sqp_values", [Z, U, P], [J, F], jit=jit)
 
 
+def _rollout_function(ocp: OCP, jit: bool) -> Compiled:
+    """(x̂, U) → Z (nx × N+1): the states the inputs give from x̂ under the model's dynamics."""
+    N, nx, nu = ocp.N, ocp.nx, ocp.nu
+    x0, U = ca.SX.sym("x0", nx), ca.SX.sym("U", nu, N)
+    Z = [x0]
+    for k in range(N):
+        Z.append(ocp.dynamics(Z[-1], U[:, k]))
+    return Compiled("sqp_rollout", [x0, U], [ca.horzcat(*Z)], jit=jit)
+
+
 @dataclass(frozen=True)
 class SolveData:
     """What one solve is about: the model, x̂, P (N+1, np), weights c, bounded objectives j and their δ_j."""
@@ -148,6 +158,7 @@ class Model:
         self._full = _horizon(ocp, "sqp_full", stage_full, term_full, jit)
         self._first = _horizon(ocp, "sqp_first", stage_first, term_first, jit)
         self._values = _values_function(ocp, jit)
+        self._rollout = _rollout_function(ocp, jit)
         self.riccati = riccati_for(N, nx, nu, jit) if exact else None
         self.nr = [(ocp.objectives[j].stage_weight.shape[1], len(ocp.objectives[j].terminal_weight)) for j in cones]
 
@@ -168,6 +179,10 @@ class Model:
         Z, U = self.split(w)
         J, F = self._values(Z.T, U.T, P.T)
         return J.ravel(), np.ascontiguousarray(F.T)
+
+    def rollout(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """States (N+1, nx) that the inputs U (N, nu) give from x̂."""
+        return np.ascontiguousarray(self._rollout(x0, U.T)[0].T)
 
     def evaluate(self, w: np.ndarray, x0: np.ndarray, P: np.ndarray, lam: np.ndarray, se: np.ndarray,
                  sg: np.ndarray, hessian: bool = True) -> Evaluation:
