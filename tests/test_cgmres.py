@@ -1,7 +1,8 @@
 """The compiled C/GMRES update (solvers.pmp.cgmres_step): its sweeps, one update against a NumPy reference.
 
 A small OCP (two states, two inputs, one of them bounded on one side only, stage weights that change
-along the horizon) keeps the C build short; the backend's closed loops are in tests/test_pmp.py.
+along the horizon) keeps the C build short; the backend's closed loops are in tests/test_pmp.py, but
+for the Newton corrections of an update that drifted (a closed loop with measurement noise), here.
 """
 
 from __future__ import annotations
@@ -10,10 +11,14 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from bench.closed_loop import run_closed_loop
+from problems.errors import ScenarioError
 from problems.ocp import OCP, Objective
+from solvers import make_solver
 from solvers.pmp.bounds import FRACTION_TO_BOUNDARY
 from solvers.pmp.cgmres import Continuation, continuation, krylov_dimension
 from solvers.pmp.cgmres_step import sweeps
+from tests.helpers import problem_for
 
 N = 6
 GAMMA = 1e-3
@@ -216,3 +221,56 @@ def test_krylov_dimension_option_and_rule():
     ocp = _toy()
     assert continuation(ocp, 0, False).krylov_dim == 2 * N  # n = 12 < 15
     assert continuation(ocp, 0, False) is continuation(ocp, 2 * N, False)  # the same compiled update, cached
+
+
+NOISE = np.array([0.05, 0.05, 0.02, 0.02, 0.02, 0.01])  # σ of the measured (x, y, ψ, u, v, r), as the noise family's
+
+
+def _noisy(seed: int):
+    """ξ ↦ ξ + seeded Gaussian noise on (x, y, ψ, u, v, r) (s and what follows are the controller's own)."""
+    rng = np.random.default_rng(seed)
+
+    def measure(xi: np.ndarray) -> np.ndarray:
+        noise = np.zeros(len(xi))
+        noise[:6] = NOISE * rng.standard_normal(6)
+        return np.asarray(xi, float) + noise
+
+    return measure
+
+
+def test_noisy_measurements_are_corrected_not_reported_as_drift():
+    """paper-ws with measurement noise: 24 of 60 C/GMRES steps ended "continuation drift" (0 after the fix).
+
+    A measured state that jumps moves the solution by up to hundreds of N, further than one linearised
+    update follows (‖H_ω‖∞ 1e2 … 1e5 after it). The drift was reported, the shifted plan applied, and Newton
+    restarted a step later; that restart set the drift rule's scale anew at a guess next to the solution
+    (‖∇f‖∞ 5e2 … 1e4 against 3.2e4 at the cold start), so the next update drifted again. Now the update is
+    corrected by Newton at the same state (counted: status, iterations) and the scale is the cold start's.
+    """
+    pb = problem_for("paper-ws")
+    cg = run_closed_loop(pb, make_solver("pmp-cgmres"), steps=60, measure=_noisy(2))
+    newton = run_closed_loop(pb, make_solver("pmp-newton"), steps=60, measure=_noisy(2))
+    rows = cg.rows[:-1]
+    failed = [r["status"] for r in rows if not r["success"]]
+    assert len(failed) <= 2, failed  # measured 0 (24 before)
+    corrected = [r for r in rows if r["status"].startswith("continuation corrected")]
+    assert len(corrected) >= 10, len(corrected)  # measured 33: the noise is what a single update cannot follow
+    assert all(2 <= r["iterations"] <= 1 + 20 for r in corrected), [r["iterations"] for r in corrected]
+    plain = [r["status"] for r in rows[1:] if r["success"] and not r["status"].startswith("continuation corrected")]
+    assert set(plain) <= {"continuation step"}, set(plain)
+    # the path is followed as well as the converged backend follows it (measured 0.0544 against 0.0533)
+    ours, theirs = cg.metrics()["rms_path_error_second_half"], newton.metrics()["rms_path_error_second_half"]
+    assert ours <= 1.2 * theirs, (ours, theirs)
+
+
+def test_corrections_option():
+    """0 reports an update past the drift bound as drift, without Newton iterations; negative is refused."""
+    pb = problem_for("paper-ws")
+    runs = {n: run_closed_loop(pb, make_solver("pmp-cgmres", {"corrections": n}), steps=12, measure=_noisy(2))
+            for n in (0, 20)}
+    off = [r for r in runs[0].rows[1:-1] if not r["success"]]
+    assert off and all(r["status"].startswith("continuation drift") and r["iterations"] == 1 for r in off)
+    assert all(r["success"] for r in runs[20].rows[:-1])
+    with pytest.raises(ScenarioError) as err:
+        make_solver("pmp-cgmres", {"corrections": -1})
+    assert err.value.field == "solver.corrections"

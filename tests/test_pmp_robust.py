@@ -93,16 +93,20 @@ def test_cgmres_reports_drift_and_restarts():
     """paper-lo: C/GMRES's stage 1 drifted (x 1.99 against 0.57 at step 30) while reporting success.
 
     A continuation step with ‖H_ω‖∞ > CONTINUATION_STATIONARITY · max(1, ‖∇f‖∞ at the start of the Newton
-    solve that began the continuation) is now a failure with a status saying so, and the next step starts
-    over with Newton; the trajectory stays with the converged backends'.
+    solve that began the continuation) is a failure with a status saying so where no Newton correction is
+    allowed (``corrections = 0``), and the next step starts over with Newton; the trajectory stays with the
+    converged backends'. With the default corrections the same steps are corrected within the step.
     """
     pb = problem_for("paper-lo")
-    cg = run_closed_loop(pb, make_solver("pmp-cgmres"), steps=40)
+    cg = run_closed_loop(pb, make_solver("pmp-cgmres", {"corrections": 0}), steps=40)
     newton = run_closed_loop(pb, make_solver("pmp-newton"), steps=40)
     drift = [r for r in cg.rows[:-1] if not r["success"]]
     assert drift and all("continuation drift" in r["status"] for r in drift), [r["status"] for r in drift]
     assert len(drift) <= 4
     assert abs(cg.column("x")[30] - newton.column("x")[30]) <= 0.05
+    corrected = run_closed_loop(pb, make_solver("pmp-cgmres"), steps=40)
+    assert all(r["success"] for r in corrected.rows[:-1])
+    assert abs(corrected.column("x")[30] - newton.column("x")[30]) <= 0.05
 
 
 def test_cgmres_drift_rule_flags_a_continuation_off_its_solution():

@@ -58,9 +58,15 @@ Methods (``PMPSolver(name, options, method=...)``; backends pmp-newton, pmp-cgmr
   start or a reset) it runs Newton to convergence. An update is one step by design:
   ``success`` means a finite iterate strictly inside the bounds whose residual ‖H_ω‖∞ (in
   stats["stationarity"]) is at most CONTINUATION_STATIONARITY = 1e-2 times max(1, ‖∇f‖∞) at
-  the start of the Newton solve that began the continuation (Newton's own tolerance scale);
-  beyond it the update is reported as ``success = False``, status "continuation drift: …", and
-  the next call starts over with Newton (solvers/pmp/solver.py states the measurements).
+  the start of the Newton solve that began the continuation (Newton's own tolerance scale,
+  kept through the warm restarts below). An update beyond it (the state jumped further than
+  one linearised step follows: measurement noise, a far-off start with saturated inputs) is
+  corrected by at most ``corrections`` (default 20) Newton iterations at the current data from
+  the update; back within the bound, the step is a success with status "continuation
+  corrected: …", ``iterations`` = 1 + the Newton iterations, and the continuation goes on from
+  there with the preconditioner's curvature taken anew. Otherwise (or with corrections = 0)
+  it is reported as ``success = False``, status "continuation drift: …", and the next call
+  starts over with Newton (solvers/pmp/solver.py states the measurements).
 
 Objective bounds J_j ≤ δ_j (LO stage 2, (18b)) are handled by an augmented-Lagrangian
 outer loop: minimise Φ + Σ_j (max(0, ν_j + ρ(J_j − δ_j))² − ν_j²)/(2ρ) by Newton, then
@@ -125,6 +131,9 @@ class PMPOptions(Options):
     fd_step: float = option(1e-6, lambda k, v: number(k, v, positive=True), "C/GMRES: difference step h")
     krylov_dim: int = option(0, lambda k, v: integer(k, v, 0, 1000),
                              "C/GMRES: Krylov dimension; 0: ⌈N·nu/8⌉ kept in [15, 20] (solvers.pmp.cgmres.krylov_dimension)")
+    corrections: int = option(20, lambda k, v: integer(k, v, 0, 1000),
+                              "C/GMRES: Newton iterations at most that correct an update past the drift bound; "
+                              "0: the update is reported as drift")
     jit: bool = option(True, flag, "compile Newton's stage blocks and Riccati recursion, and C/GMRES's update, to C "
                                    "(the virtual machine without a compiler)")
     al_rho: float = option(1e-2, lambda k, v: number(k, v, positive=True), "initial AL penalty ρ (×10 on slow progress)")
@@ -146,7 +155,8 @@ register(Backend(
     options=PMPOptions, factory=lambda name, options: PMPSolver(name, options, "cgmres"),
     capabilities=_PMP_CAPABILITIES, agreement_tol=1e-3,
     approximate=_BARRIER + "; one continuation update per step, not converged (a step whose ‖H_ω‖∞ exceeds 1e-2 "
-                           "of the gradient scale is reported as a failure, 'continuation drift')",
+                           "of the gradient scale is corrected by at most `corrections` (20) Newton iterations, "
+                           "'continuation corrected', else reported as a failure, 'continuation drift')",
     stats={**STATS, "gmres_iterations": Stat("-", "Krylov dimension used (fixed per problem: the option, or its default rule)"),
            "gmres_residual": Stat("-", "‖b − F_U ΔU‖ GMRES reached")},
 ))

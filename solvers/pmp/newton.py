@@ -49,17 +49,22 @@ def newton_homotopy(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions"
     return U, "converged", total, True
 
 
-def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: float) -> tuple:
-    """Damped Newton on H_ω(U) = 0 with the barrier weight ``gamma``: (U, status, iterations, success)."""
+def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: float,
+           max_iter: int | None = None) -> tuple:
+    """Damped Newton on H_ω(U) = 0 with the barrier weight ``gamma``: (U, status, iterations, success).
+
+    ``max_iter``: the iteration limit instead of the option's (C/GMRES's corrections, solvers.pmp.solver).
+    """
     F, Phi, Z, Lam, J = fun.residual(U, theta, gamma)
     scale = max(1.0, float(np.max(np.abs(fun.gradient(U, theta)))))
     tol = o.tol * scale * gamma / o.gamma
-    for it in range(o.max_iter + 1):
+    max_iter = o.max_iter if max_iter is None else max_iter
+    for it in range(max_iter + 1):
         if not (np.all(np.isfinite(F)) and np.isfinite(Phi) and np.all(np.isfinite(Z)) and np.all(np.isfinite(Lam))):
             return U, "non-finite evaluation", it, False
         if np.all(np.abs(F) <= tol + fun.rounding(U, gamma)):
             return U, "converged", it, True
-        if it == o.max_iter:
+        if it == max_iter:
             break
         if time.perf_counter() > theta.deadline:
             return U, "timeout", it, False
@@ -80,7 +85,7 @@ def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: 
             return U, "converged" if ok else "line search failed", it, ok
         U = trial
         F, Phi, Z, Lam, J = evaluated
-    return U, "maximum iterations", o.max_iter, False
+    return U, "maximum iterations", max_iter, False
 
 
 def _backtrack(fun: Functions, U: np.ndarray, d: np.ndarray, feedback: tuple, theta: Theta, gamma: float,

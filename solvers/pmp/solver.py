@@ -14,7 +14,7 @@ from solvers.compiled import per_ocp
 from solvers.pmp.augmented import augmented_lagrangian
 from solvers.pmp.cgmres import continuation
 from solvers.pmp.functions import Functions, Theta
-from solvers.pmp.newton import newton_homotopy
+from solvers.pmp.newton import newton, newton_homotopy
 from solvers.result import SolveResult
 
 if TYPE_CHECKING:
@@ -22,9 +22,11 @@ if TYPE_CHECKING:
 
 
 # C/GMRES: a continuation step whose ‖H_ω‖∞ exceeds this times max(1, ‖∇f‖∞ at the start of the Newton solve
-# that began the continuation) is reported as a failure. Measured on the closed loops: paper-ws stays below
-# 1.3e-4 over 200 steps (and tracks Newton's trajectory within 3e-2); paper-lo's stage 1 passes 1e-2 at
-# step ~16 and reaches 1e2 by step 30, where x is 1.99 against 0.57 for the converged backends.
+# that began the continuation) is corrected by Newton (option ``corrections``), and reported as a failure if
+# that does not bring it back within. Measured on the closed loops: paper-ws's ‖H_ω‖∞ has median 1.2 and
+# maximum 57 over 200 steps, at most 1.9e-3 of its scale 3.0e4 (and it tracks Newton's trajectory within 3e-2);
+# paper-lo's stage 1 passed 1e-2 at step ~16 and reached 1e2 by step 30, where x was 1.99 against 0.57 for
+# the converged backends (before drift was detected).
 CONTINUATION_STATIONARITY = 1e-2
 
 
@@ -53,7 +55,14 @@ class _Outcome:
     ok: bool
     D: np.ndarray | None = None  # C/GMRES: the preconditioner's model curvature
     stats: dict[str, float] = field(default_factory=dict)
-    scale: float = 1.0  # max(1, ‖∇f‖∞) at the start of the Newton solve that began the continuation
+    scale: float = 1.0  # max(1, ‖∇f‖∞) at the start of the Newton solve that began the continuation (cold)
+
+
+_SCALE = "scale"  # the memory's key of the drift rule's scale, beside the per-bounded-set (F_{t−1}, D, scale)
+
+
+def _finite(out: _Outcome) -> bool:
+    return bool(np.all(np.isfinite(out.F)) and np.all(np.isfinite(out.Z)) and np.isfinite(out.Phi))
 
 
 class PMPSolver:
@@ -98,24 +107,33 @@ class PMPSolver:
         continuing = self.method == "cgmres" and not bounded
         memory = self._memory(ocp) if continuing else {}
         kept = memory.pop(bounded, None)
-        if continuing and kept is not None and guess.lam_dyn is not None:
+        updating = continuing and kept is not None and guess.lam_dyn is not None
+        if updating:
             out = self._update(ocp, U, theta, *kept)
         else:
-            # Newton's own tolerance scale, kept for the continuation's drift rule
-            scale = max(1.0, float(np.max(np.abs(fun.gradient(U, theta))))) if continuing else 1.0
+            # Newton's own tolerance scale, kept for the continuation's drift rule. A warm restart (after a
+            # drift) keeps the scale the continuation began with: at a guess next to the solution the gradient
+            # is 2-3 orders smaller (11 … 155 at the restarts of a start 5 m off the sinusoid, against 3.0e4 at
+            # paper-ws's cold start), and the continuation's usual ‖H_ω‖∞ of 0.2 … 2 then failed about every
+            # other step, each failure a restart that set the scale again.
+            scale = memory.get(_SCALE) if continuing and guess.lam_dyn is not None else None
+            if scale is None:
+                scale = max(1.0, float(np.max(np.abs(fun.gradient(U, theta))))) if continuing else 1.0
+            if continuing:
+                memory[_SCALE] = scale
             out = self._converge(fun, U, theta, guess, continuing)
             out.scale = scale
-        finite = bool(np.all(np.isfinite(out.F)) and np.all(np.isfinite(out.Z)) and np.isfinite(out.Phi))
+        finite = _finite(out)
         if out.ok and not (finite and fun.strictly_inside(out.U)):
             out.ok, out.status = False, "non-finite or infeasible iterate"
-        if out.ok and out.status == "continuation step":
-            bound = CONTINUATION_STATIONARITY * out.scale
-            if float(np.max(np.abs(out.F))) > bound:
-                # The continuation has drifted from the solution it tracks: reported, and the next call
-                # starts over with Newton (nothing is kept for it).
-                out.ok = False
-                out.status = (f"continuation drift: ‖H_ω‖∞ = {float(np.max(np.abs(out.F))):.2e} > "
-                              f"{CONTINUATION_STATIONARITY:g}·{out.scale:.3g}")
+        if updating:
+            drift = float(np.max(np.abs(out.F))) if out.ok else float("inf")
+            if drift > CONTINUATION_STATIONARITY * out.scale:
+                # The update has left the solution it tracks (a jump of the state, e.g. measurement noise,
+                # moves the solution further than one linearised step reaches): Newton at this state,
+                # from the update where it is usable, else from the guess.
+                out = self._correct(fun, out, out.U if out.ok else U, theta, drift)
+                finite = _finite(out)
         if out.ok and continuing:
             memory[bounded] = (out.F, out.D, out.scale)
         out.stats.update({"stationarity": float(np.max(np.abs(out.F))) if finite else float("nan"),
@@ -131,6 +149,37 @@ class PMPSolver:
         return _Outcome(r.U, r.F, r.Phi, r.Z, r.Lam, r.J, "continuation step", 1, True, D,
                         {"gmres_iterations": float(step.krylov_dim), "gmres_residual": r.gmres_residual}, scale)
 
+    def _correct(self, fun: Functions, out: _Outcome, U: np.ndarray, theta: Theta, drift: float) -> _Outcome:
+        """At most ``corrections`` Newton iterations from U at the current data after an update past the drift bound.
+
+        A success when they bring ‖H_ω‖∞ within the bound: the continuation goes on from the corrected
+        solution, with the preconditioner's curvature taken there. Otherwise "continuation drift", and
+        the next call starts over with Newton (nothing is kept for it).
+        """
+        o = self.options
+        bound = CONTINUATION_STATIONARITY * out.scale
+        drifted = (f"continuation drift: ‖H_ω‖∞ = {drift:.2e} > {CONTINUATION_STATIONARITY:g}·{out.scale:.3g}"
+                   if np.isfinite(drift) else "non-finite or infeasible iterate")
+        if o.corrections == 0:
+            out.ok, out.status = False, drifted
+            return out
+        U, newton_status, iters, _ = newton(fun, U, theta, o, o.gamma, max_iter=o.corrections)
+        F, Phi, Z, Lam, J = fun.residual(U, theta, o.gamma)
+        fixed = _Outcome(U, F, Phi, Z, Lam, J, drifted, out.iterations + iters, False, out.D, out.stats, out.scale)
+        after = float(np.max(np.abs(F))) if _finite(fixed) else float("nan")
+        newton_iterations = f"{iters} Newton iteration{'s' if iters != 1 else ''}"
+        if iters > 0 and fun.strictly_inside(U) and after <= bound:
+            fixed.ok, fixed.D = True, self._curvature(fun, U, theta)
+            fixed.status = f"continuation corrected: ‖H_ω‖∞ = {drift:.2e} → {after:.2e} by {newton_iterations}"
+        else:
+            fixed.status = f"{drifted}; {after:.2e} after {newton_iterations} ({newton_status})"
+        return fixed
+
+    def _curvature(self, fun: Functions, U: np.ndarray, theta: Theta) -> np.ndarray:
+        """The preconditioner's model curvature: the diagonal of the Jacobian at U less the barrier's, floored."""
+        D = np.abs(fun.model_curvature(U, theta, self.options.gamma).ravel(order="F"))
+        return np.maximum(D, 1e-8 * max(1.0, float(np.max(D))))
+
     def _converge(self, fun: Functions, U: np.ndarray, theta: Theta, guess: Guess, continuing: bool) -> _Outcome:
         """Newton to convergence (with the AL loop for objective bounds); C/GMRES's first call too."""
         gamma = self.options.gamma
@@ -138,12 +187,8 @@ class PMPSolver:
             U, status, iters, ok = augmented_lagrangian(fun, U, theta, guess, self.options)
         else:
             U, status, iters, ok = newton_homotopy(fun, U, theta, self.options, cold=guess.lam_dyn is None)
-        D = None
-        if continuing and ok:
-            # The preconditioner's model curvature: the diagonal of the Jacobian at this solution
-            # less the barrier's, floored, kept per stage and input for the following updates.
-            D = np.abs(fun.model_curvature(U, theta, gamma).ravel(order="F"))
-            D = np.maximum(D, 1e-8 * max(1.0, float(np.max(D))))
+        # kept per stage and input for the following updates
+        D = self._curvature(fun, U, theta) if continuing and ok else None
         F, Phi, Z, Lam, J = fun.residual(U, theta, gamma)
         return _Outcome(U, F, Phi, Z, Lam, J, status, iters, ok, D)
 
