@@ -201,6 +201,10 @@ def test_single_solves_match_ipopt(installed, reference, name):
     # Warm from its own solution: at most a polishing step; only the first solve of a structure reports build_s.
     again = solver.solve(pb.ocp, z0, P, ws, s.as_guess())
     assert again.success and again.iterations <= 2 and "build_s" not in again.stats
+    # LO stage 2 likewise, converged at the start: its multipliers are consistent, a_0's bound included (whose
+    # multiplier is the accumulator's π_0 = ν; left at 0, the start's stationarity residual was ν: 2 iterations).
+    again = solver.solve(pb.ocp, z0, P, lo, s2.as_guess())
+    assert again.success and again.iterations == 0, (again.status, again.iterations)
 
 
 def test_closed_loop_matches_ipopt_and_rti_follows(installed):
@@ -253,6 +257,10 @@ def test_records():
         backend("acados-rti").options(cost="EXTERNAL")  # Gauss-Newton has no EXTERNAL cost
     with pytest.raises(ScenarioError, match="solver.qp_solver"):
         backend("acados-sqp").options(qp_solver="OSQP")
+    with pytest.raises(ScenarioError, match="solver.nu_retry"):
+        backend("acados-rti").options(nu_retry=True)  # one QP per call: no retries
+    with pytest.raises(ScenarioError, match="solver.full_step_iter"):
+        backend("acados-rti").options(full_step_iter=10)
 
 
 @pytest.mark.parametrize("name", ["paper-ws", "authors-lo-section5"])
@@ -285,13 +293,65 @@ def test_cold_solves_at_horizon_40_match_ipopt(installed, name):
     assert alone.success or alone.status in ("qp_failure", "nan_detected", "min_step"), alone.status
 
 
-def test_lo_closed_loop_matches_ipopt_through_stage_2_failures(installed):
+LO_STEPS = 120
+
+
+@pytest.fixture(scope="module")
+def paper_lo_loops(installed):
+    """paper-lo's closed loops under IPOPT and acados-sqp, LO_STEPS steps each (computed once): tables."""
+    pb = problem_for("paper-lo")
+    return (run_closed_loop(pb, make_solver("ipopt"), steps=LO_STEPS).table(),
+            run_closed_loop(pb, make_solver("acados-sqp"), steps=LO_STEPS).table())
+
+
+def _retries(tab, bit):
+    """The steps whose (last) solve ran a retry: acados_fallback's term ``bit`` (1, 2 or 4)."""
+    return (np.nan_to_num(tab["stat_acados_fallback"].to_numpy(dtype=float)).astype(int) & bit) > 0
+
+
+def test_lo_closed_loop_matches_ipopt_through_stage_2_failures(paper_lo_loops):
     """paper-lo, 45 steps: LO stage 2's exact-Hessian QPs fail on several steps (HPIPM: NaN after a short step);
     the PROJECT_REDUC_HESS fallback solves them, and the closed loop follows IPOPT's."""
-    pb = problem_for("paper-lo")
-    ref = run_closed_loop(pb, make_solver("ipopt"), steps=45).table()
-    sqp = run_closed_loop(pb, make_solver("acados-sqp"), steps=45).table()
+    ref, sqp = (tab.iloc[:46] for tab in paper_lo_loops)  # a closed loop's first 45 steps do not see the rest
     assert sqp["success"].iloc[:-1].astype(bool).all(), sqp["status"].value_counts()
-    assert np.nansum(sqp["stat_acados_fallback"]) >= 1  # the failures this covers still occur
+    assert _retries(sqp, 1).any()  # the failures this covers still occur
     distance = float(np.max(np.hypot(sqp["x"] - ref["x"], sqp["y"] - ref["y"])))
     assert distance <= 1e-5, distance
+
+
+def test_lo_closed_loop_where_merit_backtracking_stalls(paper_lo_loops):
+    """paper-lo, 120 steps: from step 57 on, LO stage 2 ends near its solution (J1 ≤ δ active, ν from 5e4 to
+    1.6e5) with merit backtracking rejecting every step, creeping at alpha_min up to max_iter: 19 of these 120
+    steps failed (max_iter) before the full-step continuation from that iterate (option full_step_iter).
+    Now none fails, the continuation covers those steps, and the closed loop follows IPOPT's (1.8e-6 m
+    measured over 200 steps, 0.7 mm before)."""
+    ref, sqp = paper_lo_loops
+    steps = sqp.iloc[:-1]
+    assert steps["success"].astype(bool).all(), steps["status"].value_counts()
+    stalled = _retries(steps, 2)
+    assert stalled.sum() >= 5, int(stalled.sum())  # measured: 23 of these steps
+    assert (steps.loc[stalled, "stat_acados_calls"] >= 2).all()  # the continuation's call counts with the first
+    distance = float(np.max(np.hypot(sqp["x"] - ref["x"], sqp["y"] - ref["y"])))
+    assert distance <= 1e-5, distance
+
+
+def test_max_iter_beyond_the_default_does_not_crash(installed, cache):
+    """max_iter is set per solve, and acados writes its per-iteration statistics unchecked into a buffer sized
+    by the max_iter the solver was built with: built with acados' default (100), LO stage 2 at an unattainable
+    tolerance ran 300 iterations and crashed the process (SIGSEGV). Run in a process of its own."""
+    proc = _python("""
+        from problems.ocp import Guess, Scalarization
+        from solvers import make_solver
+        from tests.helpers import problem_for
+
+        pb = problem_for("paper-lo")
+        z0, P, cold = pb.start()
+        s = make_solver("acados-sqp", {"tol": 1e-14, "max_iter": 300})
+        r1 = s.solve(pb.ocp, z0, P, Scalarization((1.0, 0.0)), cold)
+        lo = Scalarization((0.0, 1.0), ((0, pb.scenario.lo_delta(r1.J[0])),))
+        r2 = s.solve(pb.ocp, z0, P, lo, Guess(r1.Z, r1.U))
+        print(r1.success, r2.status, r2.iterations)
+    """, {"MOMPC_CACHE_DIR": str(cache)})
+    assert proc.returncode == 0, (proc.returncode, proc.stderr[-3000:])
+    ok, status, iterations = proc.stdout.strip().splitlines()[-1].split()
+    assert ok == "True" and status in ("max_iter", "acceptable") and int(iterations) >= 300, proc.stdout

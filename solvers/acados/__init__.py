@@ -7,7 +7,11 @@ state bounds, and LO stage 2's J1 ≤ δ exactly, as a terminal bound on a state
 accumulates J1's stage terms. Its QPs go to HPIPM (partial condensing; full condensing where
 z_N has equality bounds), or qpOASES after full condensing. Where an exact-Hessian solve fails
 in a QP, ``acados-sqp`` solves again with the Gauss-Newton Hessian, or under a bound on an
-objective with the exact one regularised by PROJECT_REDUC_HESS (option ``fallback``).
+objective with the exact one regularised by PROJECT_REDUC_HESS (option ``fallback``); where
+merit backtracking ends at max_iter, it continues from that iterate with full steps (option
+``full_step_iter``); where LO stage 2 fails from the previous step's ν, it solves again from
+ν = 0 (option ``nu_retry``). Each shows in the ``acados_fallback`` statistic; the measured
+causes are in solvers/acados/solver.py (AcadosSolver._full_step, AcadosSolver._attempt).
 
 * solvers/acados/install.py: the wheel in the project's cache (pinned by hash, installed
   on first use, never into site-packages), the native libraries loaded with ctypes;
@@ -52,6 +56,12 @@ def _positive(k, v):
 
 def _nonneg(k, v):
     return number(k, v, nonneg=True)
+
+
+def _false(k, v):
+    if v:
+        raise ScenarioError(k, "must be false")
+    return v
 
 
 def _fraction(k, v):
@@ -101,6 +111,16 @@ class AcadosOptions(Options):
                            "Gauss-Newton (convex QPs; CONVEXIFY leaves indefinite reduced Hessians on cold starts of "
                            "long horizons, N ≥ 40), or with a bounded objective (LO stage 2, whose J_j curvature "
                            "Gauss-Newton drops) the exact Hessian under PROJECT_REDUC_HESS; NONE: report the failure")
+    full_step_iter: int = option(10, lambda k, v: integer(k, v, 0, 10_000),
+                                 "where a MERIT_BACKTRACKING solve (or its fallback) ends at max_iter on short steps "
+                                 "(its last 5 below a full step), continue from its last iterate with full steps "
+                                 "(FIXED_STEP) for at most this many iterations, kept where they converge (LO stage "
+                                 "2 with J1 ≤ δ active and a large ν: the merit function rejects every step near the "
+                                 "solution and the iteration creeps at alpha_min); 0: none")
+    nu_retry: bool = option(True, flag, "where a solve with a bounded objective started from a warm ν > 0 (LO stage 2 "
+                            "from the previous step's) fails, solve once more from ν = 0, the other multipliers "
+                            "kept (the first QP at the stage-1 minimiser, where ∇J1 ≈ 0, leaves J1 ≤ δ inactive "
+                            "and the next ones fail in HPIPM)")
     cost: str = option("NONLINEAR_LS", lambda k, v: choice(k, v, COSTS),
                        "the objectives as acados' nonlinear least squares, or as an EXTERNAL cost (exact Hessian only)")
 
@@ -126,6 +146,8 @@ class AcadosRTIOptions(AcadosOptions):
                              "regularize_method (Gauss-Newton needs none)")
     globalization: str = option("FIXED_STEP", lambda k, v: choice(k, v, GLOBALIZATIONS), "the full RTI step")
     fallback: str = option("NONE", lambda k, v: choice(k, v, ("NONE",)), "none: one QP per call (RTI has no fallback)")
+    full_step_iter: int = option(0, lambda k, v: integer(k, v, 0, 0), "0: one QP per call (no continuation)")
+    nu_retry: bool = option(False, lambda k, v: _false(k, flag(k, v)), "false: one QP per call (no retry)")
 
 
 def _sqp(name: str, options: AcadosOptions):
@@ -154,10 +176,13 @@ STATS = {
     "res_comp": Stat("–", "acados' complementarity residual (NaN under RTI)"),
     "acados_status": Stat("–", "acados' status code (0 success, 1 NaN, 2 iteration limit, 3 minimal step, "
                                "4 QP failure; 100: the time limit)"),
-    "acados_calls": Stat("–", "calls into acados (1; one per iteration under a time limit; those of the fallback "
-                              "added)"),
-    "acados_fallback": Stat("–", "1 where the result comes from the fallback solver after the exact-Hessian solve "
-                                 "failed in a QP (its iterations and times are added to the first's), else 0"),
+    "acados_calls": Stat("–", "calls into acados (1; one per iteration under a time limit; those of the retries "
+                              "added: acados_fallback)"),
+    "acados_fallback": Stat("–", "the retries that ran, a sum: 1 the fallback solver after the exact-Hessian solve "
+                                 "failed in a QP, 2 the full-step continuation after max_iter, its iterate "
+                                 "reported (option full_step_iter), 4 the solve again from ν = 0 after a warm "
+                                 "LO stage 2 failed (option nu_retry); 0 the first solve alone (every run's "
+                                 "iterations, times and calls are added)"),
 }
 # Linux: acados' libhpipm gets a SONAME of its own at install (solvers/acados/install.py), no clash.
 PROCESS_CONFLICTS = () if platform.system() == "Linux" else ("libhpipm",)
@@ -166,7 +191,8 @@ CAPABILITIES = Capabilities(objective_bounds=True, state_bounds=True, multiplier
 register(Backend(
     name="acados-sqp",
     method="acados SQP (generated C, HPIPM), exact Hessian convexified (CONVEXIFY), merit backtracking; "
-           "where that fails in a QP, Gauss-Newton (LO stage 2: PROJECT_REDUC_HESS)",
+           "where that fails in a QP, Gauss-Newton (LO stage 2: PROJECT_REDUC_HESS); after max_iter, "
+           "full steps from the last iterate; a failed warm LO stage 2 again from nu = 0",
     options=AcadosOptions,
     factory=_sqp,
     capabilities=CAPABILITIES,

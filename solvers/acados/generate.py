@@ -45,6 +45,10 @@ import time
 from pathlib import Path
 
 INF = 1e10  # acados' ACADOS_INFTY: a bound this large is none
+# max_iter is set per solve (solvers/acados/shim.py), but acados sizes its per-iteration statistics by the
+# max_iter it is created with and writes them unchecked: built with its default (100), a solve with
+# max_iter = 300 wrote past them and crashed the process. Built with the option's upper bound (AcadosOptions).
+MAX_ITER = 10_000
 
 
 def _finite(lb, ub):
@@ -151,6 +155,7 @@ def build_ocp(spec: dict):
     so.hpipm_mode = opts["hpipm_mode"]
     so.qp_solver_ric_alg = opts["qp_ric_alg"]
     so.qp_solver_iter_max = opts["qp_max_iter"]
+    so.nlp_solver_max_iter = MAX_ITER
     so.qp_solver_warm_start = opts["qp_warm_start"]
     if opts["qp_tol"] > 0:  # max_iter and tol are set per solve (solvers/acados/shim.py)
         so.qp_tol = opts["qp_tol"]

@@ -133,6 +133,35 @@ void *mompc_bind(void *handle, const double *x0, const double *par, double *x, d
 
 void mompc_unbind(void *buffers) { free(buffers); }
 
+/* After a run: how many of its last acados call's final SQP steps were short (the line search's alpha < 1),
+   counted back from the last one, and (*steps) that call's steps: where a merit-backtracking solve ends at
+   max_iter, whether it crept. */
+int mompc_short_steps(void *handle, int *steps) {
+    mompc_handle *h = handle;
+    int iters = 0, m = 0, n = 0, count = 0;
+    ocp_nlp_get(h->config, h->solver, "sqp_iter", &iters);
+    ocp_nlp_get(h->config, h->solver, "stat_m", &m);
+    ocp_nlp_get(h->config, h->solver, "stat_n", &n);
+    int rows = iters + 1 < m ? iters + 1 : m;
+    *steps = rows - 1;
+    if (rows < 2 || n < 7) return 0;
+    /* acados' layout: column-major, rows x (1 + stat_n), column 7 the step alpha of the iteration before */
+    double *stat = malloc(sizeof(double) * rows * (n + 1));
+    if (!stat) return 0;
+    ocp_nlp_get(h->config, h->solver, "statistics", stat);
+    for (int i = rows - 1; i >= 1 && stat[i + 7 * rows] < 1.0; i--) count++;
+    free(stat);
+    return count;
+}
+
+/* on = 1: FIXED_STEP (steps of the built step_length), 0: MERIT_BACKTRACKING, for the runs that follow:
+   the continuation of a merit-backtracking solve that crept to max_iter (solvers/acados/solver.py). */
+void mompc_full_step(void *handle, int on) {
+    mompc_handle *h = handle;
+    char *globalization = on ? "fixed_step" : "merit_backtracking";
+    ocp_nlp_solver_opts_set(h->config, h->opts, "globalization", globalization);
+}
+
 /* One solve from the bound buffers, with acados' max_iter and its four tolerances set to tol.
    time_limit > 0: one SQP iteration per acados call, stopping
    once past the limit (status 100: timeout). Returns acados' status. */

@@ -19,6 +19,11 @@ objective (LO stage 2): there J_j lives only in the accumulator's dynamics, whos
 ν ∇²J_j Gauss-Newton drops (it ran into max_iter on each LO stage-2 QP failure of the paper-lo
 closed loop); those go to the exact Hessian under PROJECT_REDUC_HESS, which solves them.
 
+Two more retries, each on the same problem and shown in ``acados_fallback``: a solve that creeps
+to max_iter on short merit-backtracking steps continues from its last iterate with full steps
+(option ``full_step_iter``, :meth:`AcadosSolver._full_step`), and a warm LO stage 2 that fails from
+the previous step's ν is solved once more from ν = 0 (option ``nu_retry``, :meth:`AcadosSolver._attempt`).
+
 Scaling (exact changes of variables, undone on the way out): the model's input is u / D
 (D: the largest bound of each input, solvers/acados/build.py), and acados minimises σ f
 with σ = ``objective_scale`` (by default AUTO_SCALE / the largest weight): acados'
@@ -40,7 +45,7 @@ from __future__ import annotations
 import ctypes
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import casadi as ca
@@ -63,6 +68,8 @@ COMPILED = ("hessian", "regularize", "globalization", "qp_solver", "cond_N", "hp
             "alpha_min", "alpha_reduction", "cost", "scale_inputs")
 INF = 1e10
 RETRY = (1, 3, 4)  # nan_detected, min_step, qp_failure: the exact Hessian's QPs broke down, Gauss-Newton's may not
+CREPT = 5  # a solve at max_iter whose last steps were all short continues with full ones (see _full_step); paper-lo's
+# crept for 85 steps at alpha_min, and a short step or two (the first QPs of a warm LO stage 2) are common
 
 
 def resolve_qp_solver(ocp: OCP, compiled: dict) -> dict:
@@ -140,6 +147,9 @@ class _Native:
         lib.mompc_unbind.argtypes = [ctypes.c_void_p]
         lib.mompc_run.restype = ctypes.c_int
         lib.mompc_run.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double, ctypes.c_int, ctypes.c_double]
+        lib.mompc_full_step.argtypes = [ctypes.c_void_p, ctypes.c_int]
+        lib.mompc_short_steps.restype = ctypes.c_int
+        lib.mompc_short_steps.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_int)]
         self._free, self._unbind = lib.mompc_free, lib.mompc_unbind
         self.handle = lib.mompc_create(dims.ctypes.data)
         self.buffers = None
@@ -213,6 +223,8 @@ class _Native:
         up += list(offsets[N] + half + len(idx_N) + np.arange(nb))
         lo += list(offsets[N] + len(idx_N) + np.arange(nb))
         self.up, self.lo = np.array(up, dtype=np.intp), np.array(lo, dtype=np.intp)
+        # Stage 0's lower bounds on a_0 (= 0): their multiplier is π_0 of the accumulators (∂L/∂a_0 = π_0 − λ).
+        self.a0_lo = offsets[0] + nu + nx + np.arange(nb)
         self.z_rows, self.z_cols = np.array(self.z_rows, dtype=np.intp), np.array(self.z_cols, dtype=np.intp)
         self.nz = len(self.z_rows)
         # The slacks t of a start (same layout as lam), t = sign·v + off, v = x[src] or u[−1−src]: consistent
@@ -250,6 +262,7 @@ class _Native:
                                       self.stats.ctypes.data, self.t_src.ctypes.data, self.t_sign.ctypes.data,
                                       self.t_off.ctypes.data, self.t.ctypes.data)
         self.run = lib.mompc_run
+        self.full_step, self.short_steps = lib.mompc_full_step, lib.mompc_short_steps
 
     def __del__(self) -> None:
         buffers, self.buffers = getattr(self, "buffers", None), None
@@ -269,6 +282,27 @@ class _Entry:
         self.reported = False
 
 
+def _warm_nu(guess: Guess, nb: int) -> bool:
+    """Whether a warm start carries a multiplier ν > 0 of a bounded objective."""
+    nu = guess.nu
+    return guess.lam_dyn is not None and nu is not None and len(nu) == nb and bool(np.any(np.asarray(nu) > 0))
+
+
+@dataclass
+class _Attempt:
+    """One attempt of a solve (AcadosSolver._attempt): the solver whose buffers hold the iterate to report,
+    its σ and status, the statistics of the runs before it (None: none), what ran (the acados_fallback
+    statistic's terms) and the seconds spent building a fallback solver."""
+
+    entry: _Entry
+    n: _Native
+    sigma: float
+    code: int
+    spent: np.ndarray | None = None
+    how: int = 0
+    build_s: float = 0.0
+
+
 class AcadosSolver:
     """acados' SQP (``mode = "sqp"``) or SQP-RTI (``"rti"``) on the OCP as given."""
 
@@ -281,6 +315,10 @@ class AcadosSolver:
         self.acceptable_tol = float(self.options["acceptable_tol"])
         self.max_iter = int(self.options["max_iter"]) if mode == "sqp" else 1
         self.tol = float(self.options["tol"])
+        # The full-step continuation after max_iter (option full_step_iter): merit backtracking only.
+        merit = mode == "sqp" and self.options["globalization"] == "MERIT_BACKTRACKING"
+        self.full_step_iter = int(self.options["full_step_iter"]) if merit else 0
+        self.nu_retry = mode == "sqp" and bool(self.options["nu_retry"])
         self._compiled = {k: self.options[k] for k in COMPILED}
         self._compiled["mode"] = mode
         self._key = ("acados", mode, tuple(sorted(self._compiled.items())))
@@ -322,26 +360,105 @@ class AcadosSolver:
         bounded = tuple(j for j, _ in scal.bounds)
         entry, build_s = self._entry(ocp, bounded, self._key, self._compiled)
         started = time.perf_counter()
+        if isinstance(entry.native, _Failed):
+            return SolveResult.failure(self.name, ocp, guess, entry.native.status)
+        run = self._attempt(ocp, entry, x0, P, scal, guess, bounded, started)
+        if run.code > 0 and run.code != 100 and self.nu_retry and _warm_nu(guess, len(bounded)):
+            if self._left(started + run.build_s) is not None:  # once more from ν = 0 (see _attempt)
+                before = run.n.stats + (0.0 if run.spent is None else run.spent)
+                again = self._attempt(ocp, entry, x0, P, scal, replace(guess, nu=None), bounded,
+                                      started + run.build_s)
+                again.spent = before if again.spent is None else again.spent + before
+                again.how |= run.how | 4
+                again.build_s += run.build_s
+                run = again
+        if run.build_s:  # like the first build, not part of the solve's time
+            build_s = (build_s or 0.0) + run.build_s
+        return self._result(run.n, run.entry.terms, P, scal, run.sigma, run.code, run.spent,
+                            started + run.build_s, build_s, float(run.how))
+
+    def _attempt(self, ocp: OCP, entry: _Entry, x0: np.ndarray, P: np.ndarray, scal: Scalarization, guess: Guess,
+                 bounded: tuple[int, ...], started: float) -> _Attempt:
+        """One solve from ``guess``: the first solver, its fallback after a QP failure (option fallback), the
+        full-step continuation after max_iter (option full_step_iter), each in the time limit left.
+
+        The retry from ν = 0 (option nu_retry, :meth:`solve`), measured on LO stage 2 of authors-lo (3 of
+        200 steps failed) and line-lo (5 of 200): started at the stage-1 minimiser with the previous step's
+        ν (within 20 % of IPOPT's), the first QP leaves J1 ≤ δ inactive (ν_QP ~ 1e-8: ∇J1 ≈ 0 there, the
+        linearised row is degenerate), so its full step drops ν∇²J1 from the next Hessian and moves J1 past
+        δ; that QP's step ends at alpha_min and the one after fails in HPIPM (NaN), under CONVEXIFY and
+        under PROJECT_REDUC_HESS alike. From ν = 0 the same start converges (30 to 60 iterations) to
+        IPOPT's ν and J2, as casadi-sqp's retry does (solvers/nlpsol/sqpmethod.py).
+        """
         n = entry.native
-        if isinstance(n, _Failed):
-            return SolveResult.failure(self.name, ocp, guess, n.status)
         sigma = self.objective_scale or n.auto_scale  # acados minimises σ f
-        code = self._run(n, entry.terms, x0, P, scal, guess, sigma, bounded, self.time_limit)
-        spent = None
+        left = self._left(started)
+        code = self._run(n, entry.terms, x0, P, scal, guess, sigma, bounded, 1e-9 if left is None else left)
+        run = _Attempt(entry, n, sigma, code)
         fallback = self._fallbacks[bool(bounded)]
         if code in RETRY and fallback is not None:
-            left = self.time_limit - (time.perf_counter() - started) if self.time_limit > 0 else 0.0
-            if self.time_limit <= 0 or left > 0:
+            left = self._left(started)
+            if left is not None:
                 second, second_build = self._entry(ocp, bounded, *fallback)
                 if not isinstance(second.native, _Failed):
-                    spent = n.stats.copy()
-                    entry, n = second, second.native
-                    sigma = self.objective_scale or n.auto_scale
-                    code = self._run(n, entry.terms, x0, P, scal, guess, sigma, bounded, left)
-                    if second_build is not None:  # like the first build, not part of the solve's time
-                        build_s = (build_s or 0.0) + second_build
-                        started += second_build
-        return self._result(n, entry.terms, P, scal, sigma, code, spent, started, build_s)
+                    m = second.native
+                    run = _Attempt(second, m, self.objective_scale or m.auto_scale, code, n.stats.copy(), 1)
+                    run.code = self._run(m, second.terms, x0, P, scal, guess, run.sigma, bounded, left)
+                    run.build_s = second_build or 0.0
+        if run.code in (2, -1) and self.full_step_iter and self._crept(run.n):
+            left = self._left(started + run.build_s)
+            if left is not None:
+                run.code, run.spent, used = self._full_step(run.n, run.code, run.spent, left)
+                run.how |= 2 * used
+        return run
+
+    def _left(self, started: float) -> float | None:
+        """The time limit left for another run (0: none), None where it is spent."""
+        if self.time_limit <= 0:
+            return 0.0
+        left = self.time_limit - (time.perf_counter() - started)
+        return left if left > 0 else None
+
+    def _crept(self, n: _Native) -> bool:
+        """Whether n's last run (at max_iter, acceptable or not) ended on short steps only: the last CREPT
+        steps of its last call into acados, or all of them where it made fewer, below a full step."""
+        steps = ctypes.c_int(0)
+        short = n.short_steps(n.handle, ctypes.byref(steps))
+        return short > 0 and short >= min(CREPT, steps.value)
+
+    def _full_step(self, n: _Native, code: int, spent: np.ndarray | None,
+                   time_limit: float) -> tuple[int, np.ndarray, bool]:
+        """Continue a solve that ended at max_iter from its last iterate, with full steps (FIXED_STEP),
+        for at most full_step_iter iterations: (status, the statistics of the runs before the reported
+        one, whether the continuation's iterate is reported).
+
+        Measured cause, paper-lo's closed loop (19 of 200 steps failed at max_iter in LO stage 2): there
+        J1 ≤ δ is active with ν from 5e4 to 1.6e5 (ν grows as δ = 1.01 J1* shrinks), and once the iterate
+        is within res_stat ~ 1e-2 of the KKT point (acados' units; dynamics residual 1e-11) the ℓ1 merit
+        function no longer decreases along the QP step (the multiplier-weighted second-order residuals
+        outweigh the cost's change, the Maratos effect): merit backtracking rejects every trial step down to
+        alpha_min and the iteration moves by 0.058 of a step per iteration, res_stat shrinking by 6 %,
+        until max_iter. From that iterate one full step converges (all 23 such steps of the 200). acados'
+        second-order correction (globalization_use_SOC) fails in HPIPM on these QPs instead. The buffers
+        hold the last iterate (x, u, π, λ; the slacks follow from x and u), so the run continues exactly
+        where the first stopped; where the continuation does not converge, that iterate and its status
+        are reported, with the continuation's iterations and times added.
+        """
+        before = [a.copy() for a in (n.x, n.u, n.pi, n.lam, n.stats)]
+        n.full_step(n.handle, 1)
+        try:
+            raw = n.run(n.handle, n.buffers, time_limit, self.full_step_iter, self.tol)
+        finally:
+            n.full_step(n.handle, 0)
+        s = n.stats
+        if raw == 2 and max(s[7], s[8], s[9], s[10]) <= self.acceptable_tol:
+            raw = -1
+        if raw == 0 or (raw == -1 and code == 2):
+            return raw, before[-1] if spent is None else before[-1] + spent, True
+        extra = s.copy() if spent is None else s + spent
+        for buffer, value in zip((n.x, n.u, n.pi, n.lam, n.stats), before):
+            buffer[:] = value
+        return code, extra, False
 
     def _run(self, n: _Native, t: _Terms, x0: np.ndarray, P: np.ndarray, scal: Scalarization, guess: Guess,
              sigma: float, bounded: tuple[int, ...], time_limit: float) -> int:
@@ -390,6 +507,8 @@ class AcadosSolver:
             m *= sigma
             lam[n.up] = np.maximum(m, 0.0)
             lam[n.lo] = np.maximum(-m, 0.0)
+            if nb:
+                lam[n.a0_lo] = np.maximum(n.pi[0, nx:], 0.0)  # else the start's stationarity residual is ν
         else:
             n.pi[:] = 0.0
         code = n.run(n.handle, n.buffers, time_limit, self.max_iter, self.tol)
@@ -398,9 +517,10 @@ class AcadosSolver:
         return code
 
     def _result(self, n: _Native, t: _Terms, P: np.ndarray, scal: Scalarization, sigma: float, code: int,
-                spent: np.ndarray | None, started: float, build_s: float | None) -> SolveResult:
-        """The solution in n's buffers, mapped back; ``spent``: the statistics of the failed exact-Hessian solve
-        before a fallback (its iterations, times and calls are added), None without one."""
+                spent: np.ndarray | None, started: float, build_s: float | None, how: float = 0.0) -> SolveResult:
+        """The solution in n's buffers, mapped back; ``spent``: the statistics of the runs whose result is not
+        the one reported (a failed exact-Hessian solve before a fallback, a continuation; their iterations,
+        times and calls are added), None without any; ``how``: the acados_fallback statistic."""
         nx, N, nb = n.nx, n.N, n.nb
         x, lam = n.x, n.lam
         s = n.stats if spent is None else n.stats + spent
@@ -427,7 +547,7 @@ class AcadosSolver:
             "solver_s": solver_s, "lin_s": float(s[3]), "qp_s": float(s[4]), "qp_solver_s": float(s[5]),
             "reg_s": float(s[6]), "overhead_s": elapsed - solver_s, "res_stat": float(n.stats[7]),
             "res_eq": float(n.stats[8]), "res_ineq": float(n.stats[9]), "res_comp": float(n.stats[10]),
-            "acados_status": float(code), "acados_calls": float(s[12]), "acados_fallback": float(spent is not None),
+            "acados_status": float(code), "acados_calls": float(s[12]), "acados_fallback": how,
         }
         if build_s is not None:
             stats["build_s"] = build_s
