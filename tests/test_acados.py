@@ -246,6 +246,23 @@ def test_statistics_time_limit_and_a_quiet_stdout(installed, capfd):
     assert np.isnan(rti.stats["res_stat"])
 
 
+def test_results_own_their_arrays(installed):
+    """The shim maps each solution into buffers the next solve overwrites: a SolveResult's arrays are copies,
+    and its J is the OCP's objectives at its (Z, U)."""
+    pb = problem_for("paper-ws")
+    z0, P, cold = pb.start()
+    ws = Scalarization((0.5, 0.5))
+    solver = make_solver("acados-rti")
+    first = solver.solve(pb.ocp, z0, P, ws, cold)
+    fields = ("Z", "U", "J", "lam_dyn", "lam_u", "lam_z", "nu")
+    kept = {f: np.array(getattr(first, f)) for f in fields}
+    second = solver.solve(pb.ocp, z0, P, ws, first.as_guess())
+    assert not np.array_equal(second.U, first.U)  # another RTI step: the buffers changed
+    assert all(np.array_equal(getattr(first, f), kept[f]) for f in fields)
+    assert np.allclose(first.J, pb.ocp.evaluate(first.Z, first.U, P), rtol=1e-12, atol=0)
+    assert first.objective == float(np.dot(ws.weights, first.J))
+
+
 def test_records():
     for name, rti in (("acados-sqp", False), ("acados-rti", True)):
         b = backend(name)

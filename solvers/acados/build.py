@@ -7,6 +7,11 @@ shim's source. It lives in ``<cache>/acados-solvers/<hash>/libmompc_acados.so`` 
 generated C beside it); building writes a temporary folder that is renamed when complete,
 under a lock, so a killed or concurrent build never leaves half a solver. Only the first
 solve of a structure pays the build (reported as the ``build_s`` statistic).
+
+The shim also evaluates the objectives J_i at the solution (and, for LO, the accumulators' start)
+with CasADi functions of the OCP's own (solvers/acados/solver.py, _terms_functions): generated as C
+and compiled beside the solvers, ``<cache>/acados-solvers/terms-<hash>.so``, named by a hash of the
+serialised functions, the flags, the casadi version and the compiler; the shim calls them directly.
 """
 
 from __future__ import annotations
@@ -27,7 +32,7 @@ import numpy as np
 from problems.ocp import OCP
 from solvers.acados import install
 from solvers.acados.shim import SHIM_C
-from solvers.compiled import cache_dir
+from solvers.compiled import CFLAGS, cache_dir
 
 LIBRARY = "libmompc_acados.so"
 BUILD_TIMEOUT_S = 900
@@ -119,3 +124,36 @@ def _build(s: dict, folder: Path) -> None:
         os.rename(tmp, folder)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def terms_library(functions: tuple[ca.Function, ...]) -> Path:
+    """``functions`` generated as C and compiled into one library (the on-disk cache; built on a miss), whose
+    symbols ``<name>`` and ``<name>_work`` the shim calls."""
+    h = hashlib.sha256()
+    for part in (*(f.serialize() for f in functions), " ".join(CFLAGS), ca.__version__, install.compiler()):
+        h.update(b"\0" + part.encode())
+    root = cache_dir() / "acados-solvers"
+    library = root / f"terms-{h.hexdigest()[:20]}.so"
+    if library.is_file():
+        return library
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        with install._lock(root / f".{library.stem}.lock"), tempfile.TemporaryDirectory(dir=root) as tmp:
+            if library.is_file():
+                return library
+            source = Path(tmp) / "acados_terms.c"
+            generator = ca.CodeGenerator(source.name, {"with_header": False})
+            for fun in functions:
+                generator.add(fun)
+            generator.generate(f"{tmp}{os.sep}")
+            built = Path(tmp) / library.name
+            proc = subprocess.run([install.compiler(), *CFLAGS, str(source), "-o", str(built), "-lm"],
+                                  capture_output=True, text=True, timeout=600)
+            if proc.returncode != 0:
+                raise BuildError(f"compiling the objective terms failed: {(proc.stderr or proc.stdout).strip()[-300:]}")
+            os.replace(built, library)
+    except OSError as exc:
+        raise BuildError(f"cannot write the solver cache {root} ({exc})") from None
+    except subprocess.TimeoutExpired:
+        raise BuildError("compiling the objective terms took over 600 s") from None
+    return library

@@ -3,8 +3,9 @@
 For each OCP, set of bounded objectives and compiled options, the solver library comes
 from the on-disk cache (solvers/acados/build.py; built on a miss) and is loaded once per
 process (:class:`_Native`, kept by ``per_ocp``). Its buffers are bound to the C shim once
-(solvers/acados/shim.py); a solve writes x̂, the stage parameters, the starting point, its
-multipliers and δ into them, makes one call, and reads the solution back from them.
+(solvers/acados/shim.py); a solve copies x̂, the stage parameters, the guess with its multipliers
+and δ into them and makes one call, in which the shim writes the start in acados' units, solves,
+and maps the solution back (J_i included) for the solve to copy out.
 
 Fallback (``acados-sqp``, option ``fallback``): where the exact-Hessian solve ends with a QP
 that HPIPM could not solve (qp_failure, nan_detected, min_step), the same start goes to a second
@@ -54,7 +55,7 @@ import numpy as np
 from problems.ocp import OCP, Guess, Scalarization
 from solvers.acados import build, install
 from solvers.acados.shim import STAT_FIELDS
-from solvers.compiled import compile_function, per_ocp
+from solvers.compiled import per_ocp
 from solvers.result import SolveResult
 
 STATUS = {-1: "acceptable", 0: "success", 1: "nan_detected", 2: "max_iter", 3: "min_step", 4: "qp_failure", 5: "ready",
@@ -93,44 +94,55 @@ class _Failed:
     status: str
 
 
-class _Terms:
-    """J_i (no,) and the cumulative stage terms of each J_i (no, N+1) at (Z, U, P), through buffers.
+def _terms_functions(ocp: OCP) -> tuple[ca.Function, ca.Function]:
+    """Of (Z, U, P): J_i (no,) and the cumulative stage terms of each J_i (no, N+1); J_i alone.
 
     Inputs are the row-per-stage arrays as they are (their C order is CasADi's column-major
-    layout of the columns-per-stage matrices); compiled to C (on-disk cache) where it can be.
+    layout of the columns-per-stage matrices).
     """
+    N, nx, nu, npar = ocp.N, ocp.nx, ocp.nu, ocp.np_stage
+    Z, U, P = ca.SX.sym("Z", nx, N + 1), ca.SX.sym("U", nu, N), ca.SX.sym("P", npar, N + 1)
+    rows = []
+    for o in ocp.objectives:
+        acc, row = 0, [ca.SX(0)]
+        for k in range(N):
+            r = o.stage_residual(Z[:, k], U[:, k], P[:, k])
+            acc = acc + ca.dot(o.stage_weight[k] * r, r)
+            row.append(acc)
+        rows.append(ca.horzcat(*row))
+    J = ca.vertcat(*ocp.objective_expressions(Z, U, P))
+    return (ca.Function("acados_terms", [Z, U, P], [J, ca.densify(ca.vertcat(*rows))]),
+            ca.Function("acados_objectives", [Z, U, P], [J]))
+
+
+class _Terms:
+    """The OCP's terms functions compiled (solvers/acados/build.py, terms_library), for the shim to call: through
+    CasADi's own buffers the evaluation of J cost 6 µs a solve, more than the rest of the harness should."""
 
     def __init__(self, ocp: OCP) -> None:
-        N, nx, nu, npar = ocp.N, ocp.nx, ocp.nu, ocp.np_stage
-        Z, U, P = ca.SX.sym("Z", nx, N + 1), ca.SX.sym("U", nu, N), ca.SX.sym("P", npar, N + 1)
-        rows = []
-        for o in ocp.objectives:
-            acc, row = 0, [ca.SX(0)]
-            for k in range(N):
-                r = o.stage_residual(Z[:, k], U[:, k], P[:, k])
-                acc = acc + ca.dot(o.stage_weight[k] * r, r)
-                row.append(acc)
-            rows.append(ca.horzcat(*row))
-        J = ca.vertcat(*ocp.objective_expressions(Z, U, P))
-        fun = ca.Function("acados_terms", [Z, U, P], [J, ca.densify(ca.vertcat(*rows))])
-        self.function = compile_function(fun) or fun
-        self.Z, self.U, self.P = np.zeros((N + 1, nx)), np.zeros((N, nu)), np.zeros((N + 1, npar))
-        self.J, self.cum = np.zeros(len(ocp.objectives)), np.zeros((N + 1, len(ocp.objectives)))
-        self._buffer, self._eval = self.function.buffer()
-        for i, a in enumerate((self.Z, self.U, self.P)):
-            self._buffer.set_arg(i, memoryview(a))
-        self._buffer.set_res(0, memoryview(self.J))
-        self._buffer.set_res(1, memoryview(self.cum))  # column-major (no, N+1): rows per stage here
+        functions = _terms_functions(ocp)
+        self.library = ctypes.CDLL(str(build.terms_library(functions)), mode=ctypes.RTLD_LOCAL)
+        address = lambda name: ctypes.cast(getattr(self.library, name), ctypes.c_void_p).value  # noqa: E731
+        self.terms, self.objectives = (address(f.name()) for f in functions)
+        self.works = np.array([address(f"{f.name()}_work") for f in functions], dtype=np.uintp)
 
-    def __call__(self) -> None:
-        self._eval()
+
+def _views(block: np.ndarray, *shapes: tuple[int, ...]) -> list[np.ndarray]:
+    """Consecutive views of ``block`` in these shapes."""
+    views, at = [], 0
+    for shape in shapes:
+        size = math.prod(shape)
+        views.append(block[at : at + size].reshape(shape))
+        at += size
+    return views
 
 
 class _Native:
     """One generated solver loaded in this process, with its bound buffers and index maps."""
 
-    def __init__(self, library: Path, spec: dict, ocp: OCP, mode: str, verbose: bool = False) -> None:
+    def __init__(self, library: Path, spec: dict, ocp: OCP, mode: str, terms: _Terms, verbose: bool = False) -> None:
         self.library = ctypes.CDLL(str(library), mode=ctypes.RTLD_LOCAL)
+        self.terms = terms  # its library stays loaded while the shim may call it
         N, nx, nu, npar = ocp.N, ocp.nx, ocp.nu, ocp.np_stage
         self.bounded = tuple(spec["bounded"])
         nb = len(self.bounded)
@@ -143,10 +155,10 @@ class _Native:
         lib.mompc_create.argtypes = [ctypes.c_void_p]
         lib.mompc_free.argtypes = [ctypes.c_void_p]
         lib.mompc_bind.restype = ctypes.c_void_p
-        lib.mompc_bind.argtypes = [ctypes.c_void_p] * 9 + [ctypes.c_int] + [ctypes.c_void_p] * 5
+        lib.mompc_bind.argtypes = [ctypes.c_void_p] * 9 + [ctypes.c_int] + [ctypes.c_void_p] * 14
         lib.mompc_unbind.argtypes = [ctypes.c_void_p]
         lib.mompc_run.restype = ctypes.c_int
-        lib.mompc_run.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double, ctypes.c_int, ctypes.c_double]
+        lib.mompc_run.argtypes = [ctypes.c_void_p]
         lib.mompc_full_step.argtypes = [ctypes.c_void_p, ctypes.c_int]
         lib.mompc_short_steps.restype = ctypes.c_int
         lib.mompc_short_steps.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_int)]
@@ -181,7 +193,7 @@ class _Native:
         for i, o in enumerate(ocp.objectives):
             self.par[:, col : col + nrN[i]] = o.terminal_weight
             col += nrN[i]
-        self.col_c = npar
+        self.col_c, self.col_g = npar, 0
         if nb:  # bounded: (g, e, p_next) close the parameter vector
             self.col_g = col
             self.par[N - 1, col + nb] = 1.0  # e_k: the terminal term joins the accumulator on stage N−1
@@ -256,11 +268,30 @@ class _Native:
         self.t_acc_lo = n_lo + np.arange(nb)
         self.t_acc_up = offsets[N] + half + len(idx_N) + np.arange(nb)
         self.m_scale = np.concatenate([np.tile(self.D, N), np.ones(nx + self.nz + nb)])  # acados' m / σ: ours × this
+        # What a solve copies in (the shim writes the start from it) and what it copies out (the SolveResult's
+        # arrays, mapped back by the shim): one block each, a view per array.
+        self.x0_z = self.x0[:nx]
+        self.inputs = np.zeros((N + 1) * npar + no + 3 * (N + 1) * nx + 2 * N * nu + 2 * nb)
+        (self.in_P, self.in_w, self.in_Z, self.in_U, self.in_lam_dyn, self.in_lam_u, self.in_lam_z, self.in_nu,
+         self.in_delta) = _views(self.inputs, (N + 1, npar), (no,), (N + 1, nx), (N, nu), (N + 1, nx), (N, nu),
+                                 (N + 1, nx), (nb,), (nb,))
+        self.out = np.zeros(3 * (N + 1) * nx + 2 * N * nu + no + nb)
+        self.o_Z, self.o_U, self.o_J, self.o_lam_dyn, self.o_lam_u, self.o_lam_z, self.o_nu = _views(
+            self.out, (N + 1, nx), (N, nu), (no,), (N + 1, nx), (N, nu), (N + 1, nx), (nb,))
+        self.args = np.zeros(5)  # mompc_run's: time_limit, max_iter, tol, σ, start
+        self.layout = np.concatenate([[npar, no, nb, len(self.up), self.nz, self.col_c, self.col_g], self.up, self.lo,
+                                      self.z_rows * nx + self.z_cols, self.a0_lo, self.t_acc_lo, self.t_acc_up,
+                                      self.bounded]).astype(np.int32)
         self.buffers = lib.mompc_bind(self.handle, self.x0.ctypes.data, self.par.ctypes.data, self.x.ctypes.data,
                                       self.u.ctypes.data, self.pi.ctypes.data, self.lam.ctypes.data,
                                       self.lbN.ctypes.data, self.ubN.ctypes.data, len(self.ubN) if nb else 0,
                                       self.stats.ctypes.data, self.t_src.ctypes.data, self.t_sign.ctypes.data,
-                                      self.t_off.ctypes.data, self.t.ctypes.data)
+                                      self.t_off.ctypes.data, self.t.ctypes.data, self.layout.ctypes.data,
+                                      self.m_scale.ctypes.data, self.D.ctypes.data, self.inputs.ctypes.data,
+                                      self.out.ctypes.data, self.args.ctypes.data, terms.terms, terms.objectives,
+                                      terms.works.ctypes.data)
+        if not self.buffers:
+            raise RuntimeError("acados: the shim could not allocate its buffers")
         self.run = lib.mompc_run
         self.full_step, self.short_steps = lib.mompc_full_step, lib.mompc_short_steps
 
@@ -274,11 +305,10 @@ class _Native:
 
 
 class _Entry:
-    """What a solver keeps per (OCP, bounded objectives): the native solver, the objective terms."""
+    """What a solver keeps per (OCP, bounded objectives): the native solver."""
 
     def __init__(self) -> None:
         self.native: _Native | _Failed | None = None
-        self.terms: _Terms | None = None
         self.reported = False
 
 
@@ -288,7 +318,7 @@ def _warm_nu(guess: Guess, nb: int) -> bool:
     return guess.lam_dyn is not None and nu is not None and len(nu) == nb and bool(np.any(np.asarray(nu) > 0))
 
 
-@dataclass
+@dataclass(slots=True)
 class _Attempt:
     """One attempt of a solve (AcadosSolver._attempt): the solver whose buffers hold the iterate to report,
     its σ and status, the statistics of the runs before it (None: none), what ran (the acados_fallback
@@ -341,15 +371,14 @@ class AcadosSolver:
             return entry, None
         started = time.perf_counter()
         entry.native = self._load(ocp, bounded, compiled)
-        if not isinstance(entry.native, _Failed):
-            entry.terms = per_ocp(ocp, "acados-terms", lambda: _Terms(ocp))
         return entry, time.perf_counter() - started  # build_s: reported by the first solve only
 
     def _load(self, ocp: OCP, bounded: tuple[int, ...], compiled: dict) -> _Native | _Failed:
         try:
             install.load()
             library, spec, _ = build.solver_library(ocp, bounded, resolve_qp_solver(ocp, compiled))
-            return _Native(library, spec, ocp, self.mode, bool(self.options["verbose"]))
+            terms = per_ocp(ocp, "acados-terms", lambda: _Terms(ocp))
+            return _Native(library, spec, ocp, self.mode, terms, bool(self.options["verbose"]))
         except install.AcadosUnavailable as exc:
             return _Failed(f"unavailable: {exc}")
         except (build.BuildError, OSError, RuntimeError) as exc:
@@ -374,8 +403,7 @@ class AcadosSolver:
                 run = again
         if run.build_s:  # like the first build, not part of the solve's time
             build_s = (build_s or 0.0) + run.build_s
-        return self._result(run.n, run.entry.terms, P, scal, run.sigma, run.code, run.spent,
-                            started + run.build_s, build_s, float(run.how))
+        return self._result(run.n, scal, run.code, run.spent, started + run.build_s, build_s, float(run.how))
 
     def _attempt(self, ocp: OCP, entry: _Entry, x0: np.ndarray, P: np.ndarray, scal: Scalarization, guess: Guess,
                  bounded: tuple[int, ...], started: float) -> _Attempt:
@@ -393,7 +421,7 @@ class AcadosSolver:
         n = entry.native
         sigma = self.objective_scale or n.auto_scale  # acados minimises σ f
         left = self._left(started)
-        code = self._run(n, entry.terms, x0, P, scal, guess, sigma, bounded, 1e-9 if left is None else left)
+        code = self._run(n, x0, P, scal, guess, sigma, len(bounded), 1e-9 if left is None else left)
         run = _Attempt(entry, n, sigma, code)
         fallback = self._fallbacks[bool(bounded)]
         if code in RETRY and fallback is not None:
@@ -403,12 +431,12 @@ class AcadosSolver:
                 if not isinstance(second.native, _Failed):
                     m = second.native
                     run = _Attempt(second, m, self.objective_scale or m.auto_scale, code, n.stats.copy(), 1)
-                    run.code = self._run(m, second.terms, x0, P, scal, guess, run.sigma, bounded, left)
+                    run.code = self._run(m, x0, P, scal, guess, run.sigma, len(bounded), left)
                     run.build_s = second_build or 0.0
         if run.code in (2, -1) and self.full_step_iter and self._crept(run.n):
             left = self._left(started + run.build_s)
             if left is not None:
-                run.code, run.spent, used = self._full_step(run.n, run.code, run.spent, left)
+                run.code, run.spent, used = self._full_step(run.n, run.sigma, run.code, run.spent, left)
                 run.how |= 2 * used
         return run
 
@@ -426,7 +454,7 @@ class AcadosSolver:
         short = n.short_steps(n.handle, ctypes.byref(steps))
         return short > 0 and short >= min(CREPT, steps.value)
 
-    def _full_step(self, n: _Native, code: int, spent: np.ndarray | None,
+    def _full_step(self, n: _Native, sigma: float, code: int, spent: np.ndarray | None,
                    time_limit: float) -> tuple[int, np.ndarray, bool]:
         """Continue a solve that ended at max_iter from its last iterate, with full steps (FIXED_STEP),
         for at most full_step_iter iterations: (status, the statistics of the runs before the reported
@@ -442,12 +470,14 @@ class AcadosSolver:
         second-order correction (globalization_use_SOC) fails in HPIPM on these QPs instead. The buffers
         hold the last iterate (x, u, π, λ; the slacks follow from x and u), so the run continues exactly
         where the first stopped; where the continuation does not converge, that iterate and its status
-        are reported, with the continuation's iterations and times added.
+        are reported (its mapped result restored with it), with the continuation's iterations and times added.
         """
-        before = [a.copy() for a in (n.x, n.u, n.pi, n.lam, n.stats)]
+        buffers = (n.x, n.u, n.pi, n.lam, n.out, n.stats)
+        before = [a.copy() for a in buffers]
         n.full_step(n.handle, 1)
         try:
-            raw = n.run(n.handle, n.buffers, time_limit, self.full_step_iter, self.tol)
+            n.args[:] = (time_limit, self.full_step_iter, self.tol, sigma, 0)  # from the iterate the buffers hold
+            raw = n.run(n.buffers)
         finally:
             n.full_step(n.handle, 0)
         s = n.stats
@@ -456,104 +486,64 @@ class AcadosSolver:
         if raw == 0 or (raw == -1 and code == 2):
             return raw, before[-1] if spent is None else before[-1] + spent, True
         extra = s.copy() if spent is None else s + spent
-        for buffer, value in zip((n.x, n.u, n.pi, n.lam, n.stats), before):
+        for buffer, value in zip(buffers, before):
             buffer[:] = value
         return code, extra, False
 
-    def _run(self, n: _Native, t: _Terms, x0: np.ndarray, P: np.ndarray, scal: Scalarization, guess: Guess,
-             sigma: float, bounded: tuple[int, ...], time_limit: float) -> int:
-        """Write the start into n's buffers and make the one call: acados' status (−1: acceptable)."""
-        nx, N, nb = n.nx, n.N, n.nb
-        n.x0[:nx] = x0
-        par = n.par
-        par[:, : n.np_stage] = P
-        par[:, n.col_c : n.col_c + n.no] = scal.weights
-        par[:, n.col_c : n.col_c + n.no] *= sigma
-        x = n.x
-        x[:, :nx] = guess.Z
-        x[0, :nx] = x0
-        np.divide(guess.U, n.D, out=n.u)
-        if nb:
-            # The accumulators, their scale g = σ and their bounds in acados' units (then acados' ν is ours).
-            t.Z[:] = x[:, :nx]
-            t.U[:] = guess.U
-            t.P[:] = P
-            t()
-            x[:, nx:] = t.cum[:, bounded]
-            x[N, nx:] = t.J[list(bounded)]  # a_N holds the terminal term too
-            x[:, nx:] *= sigma
-            par[:, n.col_g : n.col_g + nb] = sigma
-            par[:N, n.npa - n.np_stage :] = P[1:]
-            deltas = [sigma * d for _, d in scal.bounds]
-            n.ubN[-nb:] = deltas
-            n.lbN[-nb:] = -np.abs(deltas)  # J_j ≥ −|δ_j|: never active (a far bound stalls HPIPM)
-            n.t_off[n.t_acc_lo] = -n.lbN[-nb:]
-            n.t_off[n.t_acc_up] = n.ubN[-nb:]
-        s = n.stats
-        warm = guess.lam_dyn is not None
-        lam = n.lam
-        lam[:] = 0.0
-        if warm:
-            np.multiply(guess.lam_dyn[1:], -sigma, out=n.pi[:, :nx])
-            parts = [np.ravel(guess.lam_u), guess.lam_dyn[0]]
+    def _run(self, n: _Native, x0: np.ndarray, P: np.ndarray, scal: Scalarization, guess: Guess, sigma: float,
+             nb: int, time_limit: float) -> int:
+        """Copy the start into n's inputs and make the one call (the shim writes it into acados in its units,
+        solves and maps the result back): acados' status (−1: acceptable). ``a[...] = b``: half the time of
+        ``a[:] = b``."""
+        n.x0_z[...] = x0
+        n.in_P[...] = P
+        n.in_w[...] = scal.weights
+        n.in_Z[...] = guess.Z
+        n.in_U[...] = guess.U
+        start = 1
+        if guess.lam_dyn is not None:  # warm: the multipliers too
+            start = 3
+            n.in_lam_dyn[...] = guess.lam_dyn
+            n.in_lam_u[...] = guess.lam_u
             if n.nz:
-                parts.append(guess.lam_z[n.z_rows, n.z_cols])
+                n.in_lam_z[...] = guess.lam_z
             if nb:
-                nu0 = guess.nu if guess.nu is not None and len(guess.nu) == nb else np.zeros(nb)
-                parts.append(np.asarray(nu0, dtype=float) / sigma)  # over σ here, times σ below
-                n.pi[:, nx:] = nu0  # the accumulators' dynamics multipliers are ν along the horizon
-            m = np.concatenate(parts)
-            m *= n.m_scale
-            m *= sigma
-            lam[n.up] = np.maximum(m, 0.0)
-            lam[n.lo] = np.maximum(-m, 0.0)
-            if nb:
-                lam[n.a0_lo] = np.maximum(n.pi[0, nx:], 0.0)  # else the start's stationarity residual is ν
-        else:
-            n.pi[:] = 0.0
-        code = n.run(n.handle, n.buffers, time_limit, self.max_iter, self.tol)
-        if code == 2 and self.mode == "sqp" and max(s[7], s[8], s[9], s[10]) <= self.acceptable_tol:
-            code = -1  # the iteration limit, at residuals within acceptable_tol: a success
+                nu0 = guess.nu
+                n.in_nu[...] = nu0 if nu0 is not None and len(nu0) == nb else 0.0
+        if nb:
+            n.in_delta[...] = [d for _, d in scal.bounds]
+        args = n.args
+        args[0], args[1], args[2], args[3], args[4] = time_limit, self.max_iter, self.tol, sigma, start
+        code = n.run(n.buffers)
+        if code == 2 and self.mode == "sqp":
+            s = n.stats
+            if max(s[7], s[8], s[9], s[10]) <= self.acceptable_tol:
+                code = -1  # the iteration limit, at residuals within acceptable_tol: a success
         return code
 
-    def _result(self, n: _Native, t: _Terms, P: np.ndarray, scal: Scalarization, sigma: float, code: int,
-                spent: np.ndarray | None, started: float, build_s: float | None, how: float = 0.0) -> SolveResult:
-        """The solution in n's buffers, mapped back; ``spent``: the statistics of the runs whose result is not
-        the one reported (a failed exact-Hessian solve before a fallback, a continuation; their iterations,
-        times and calls are added), None without any; ``how``: the acados_fallback statistic."""
-        nx, N, nb = n.nx, n.N, n.nb
-        x, lam = n.x, n.lam
-        s = n.stats if spent is None else n.stats + spent
-        t.Z[:] = x[:, :nx]
-        np.multiply(n.u, n.D, out=t.U)
-        t.P[:] = P
-        t()
-        m = lam[n.up] - lam[n.lo]
-        m /= n.m_scale
-        m /= sigma
-        lam_dyn = np.empty((N + 1, nx))
-        lam_dyn[0] = m[N * n.nu : N * n.nu + nx]
-        np.divide(n.pi[:, :nx], -sigma, out=lam_dyn[1:])
-        lam_z = np.zeros((N + 1, nx))
-        if n.nz:
-            lam_z[n.z_rows, n.z_cols] = m[N * n.nu + nx : N * n.nu + nx + n.nz]
-        nu = m[len(m) - nb :] * sigma if nb else np.zeros(0)
-        finite = math.isfinite(t.J.sum())
-        if code <= 0 and not finite:
+    def _result(self, n: _Native, scal: Scalarization, code: int, spent: np.ndarray | None, started: float,
+                build_s: float | None, how: float = 0.0) -> SolveResult:
+        """The solution the shim mapped back into n's outputs, copied (the next solve overwrites them); ``spent``:
+        the statistics of the runs whose result is not the one reported (a failed exact-Hessian solve before a
+        fallback, a continuation; their iterations, times and calls are added), None without any; ``how``: the
+        acados_fallback statistic."""
+        lam_dyn, lam_u, lam_z, nu = n.o_lam_dyn.copy(), n.o_lam_u.copy(), n.o_lam_z.copy(), n.o_nu.copy()
+        if code <= 0 and not n.stats[13]:  # J not finite (STAT_FIELDS' "finite")
             code = 1
         elapsed = time.perf_counter() - started
-        solver_s = float(s[2])
+        # Where the solve's time has always ended: Z, U, J copied, the statistics and the SolveResult made after.
+        Z, U, J = n.o_Z.copy(), n.o_U.copy(), n.o_J.copy()
+        own = n.stats.tolist()
+        s = own if spent is None else (n.stats + spent).tolist()
+        solver_s = s[2]
         stats = {
-            "solver_s": solver_s, "lin_s": float(s[3]), "qp_s": float(s[4]), "qp_solver_s": float(s[5]),
-            "reg_s": float(s[6]), "overhead_s": elapsed - solver_s, "res_stat": float(n.stats[7]),
-            "res_eq": float(n.stats[8]), "res_ineq": float(n.stats[9]), "res_comp": float(n.stats[10]),
-            "acados_status": float(code), "acados_calls": float(s[12]), "acados_fallback": how,
+            "solver_s": solver_s, "lin_s": s[3], "qp_s": s[4], "qp_solver_s": s[5], "reg_s": s[6],
+            "overhead_s": elapsed - solver_s, "res_stat": own[7], "res_eq": own[8], "res_ineq": own[9],
+            "res_comp": own[10], "acados_status": float(code), "acados_calls": s[12], "acados_fallback": how,
         }
         if build_s is not None:
             stats["build_s"] = build_s
-        J = t.J.copy()
         return SolveResult(
-            self.name, STATUS.get(code, f"status {code}"), code <= 0, t.Z.copy(), t.U.copy(), J,
-            float(np.dot(scal.weights, J)), int(s[1]) if self.mode == "sqp" else 1, elapsed,
-            lam_dyn, m[: N * n.nu].reshape(N, n.nu), lam_z, nu, stats,
+            self.name, STATUS.get(code, f"status {code}"), code <= 0, Z, U, J, float(np.dot(n.in_w, J)),
+            int(s[1]) if self.mode == "sqp" else 1, elapsed, lam_dyn, lam_u, lam_z, nu, stats,
         )
