@@ -338,3 +338,55 @@ def test_rti_takes_the_elastic_step_where_its_qp_is_infeasible():
     t = run_closed_loop(problem_for("paper-lo"), make_solver("sqp-clarabel-rti"), steps=5).table().iloc[:-1]
     assert t.success.all(), t.status.tolist()
     assert t.stat_elastic_qps.sum() >= 1
+
+
+def _failing(status: str):
+    from solvers.sqp.qp.pattern import failed_solution
+
+    return lambda s: failed_solution(s, status, 0.0)
+
+
+def test_a_qp_called_infeasible_on_the_riccati_blocks_is_retried_mirrored_before_the_elastic_qp():
+    """At paper-lo's LO stage-2 solution the transformed blocks' eigenvalues span 1e-8 to 7e10 and PIQP through
+    cvxpy called the QP infeasible (native PIQP solves it in 14 iterations; 16 of 24 failed steps of the
+    200-step closed loop): such a QP is solved again with mirrored blocks, not handed to the elastic mode."""
+    pb = problem_for("paper-ws")
+    z0, P, cold = pb.start()
+    solver = make_solver("sqp-piqp")
+    solver.solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)  # builds the QP solver
+    qp = solver._qp(pb.ocp, solver._model(pb.ocp, ()), False, 0)  # the one the solve used (cached per OCP)
+    calls, original = [], qp.solve
+
+    def once_infeasible(data):
+        calls.append(1)
+        return _failing("PIQP_PRIMAL_INFEASIBLE")(qp.s) if len(calls) == 2 else original(data)
+
+    qp.solve = once_infeasible
+    r = solver.solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)
+    assert r.success and r.stats["elastic_qps"] == 0, (r.status, r.stats["elastic_qps"])
+
+
+@pytest.mark.parametrize("fail_below, expected", [(1e-7, "acceptable"), (np.inf, "qp_failed")])
+def test_a_qp_failure_at_an_acceptable_iterate_ends_as_acceptable(fail_below, expected):
+    """As IPOPT ends at an acceptable point it cannot leave: a failed QP where the KKT residual is already
+    ≤ acceptable_tol (1e-6) returns that iterate as "acceptable"; elsewhere it is a failure."""
+    from solvers.sqp import loop
+    from solvers.sqp.qp.pattern import failed_solution
+
+    pb = problem_for("paper-ws")
+    z0, P, cold = pb.start()
+    original = loop.Iteration._solve_subproblem
+
+    def failing(self):
+        if self.kkt < fail_below:
+            return failed_solution(self.qp.s, "injected", 0.0), None
+        return original(self)
+
+    loop.Iteration._solve_subproblem = failing
+    try:
+        r = make_solver("sqp-piqp").solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)
+    finally:
+        loop.Iteration._solve_subproblem = original
+    assert r.status.startswith(expected) and r.success == (expected == "acceptable"), r.status
+    if r.success:
+        assert 1e-8 < r.stats["kkt"] <= 1e-6

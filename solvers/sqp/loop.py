@@ -98,7 +98,9 @@ class Iteration:
             sol, Ps = solved
             self.it += 1
             if not sol.success:
-                self.status = f"qp_failed: {sol.status}"
+                # As IPOPT ends where it cannot go on from an acceptable point: the iterate stands.
+                acceptable = self.kkt <= self.o.acceptable_tol and not self.rti
+                self.status, self.success = ("acceptable", True) if acceptable else (f"qp_failed: {sol.status}", False)
                 return
             step = self._step_length(sol, Ps)
             if step is None:
@@ -201,8 +203,10 @@ class Iteration:
         if not sol.success and self.use_cone and self.exact and not sol.status.endswith("Infeasible"):
             self.use_cone = False  # the cone subproblem ran into numerical trouble: go on with the linearised bound
             return None
-        if not sol.success and self.exact and Ps is not None and "INFEASIBLE" not in sol.status.upper():
-            # The Riccati-transformed blocks can be badly scaled (a large ν): retry with mirrored blocks.
+        if not sol.success and self.exact and Ps is not None:
+            # The Riccati-transformed blocks can be badly scaled (a large ν): retry with mirrored blocks. An
+            # "infeasible" too: at paper-lo's LO stage-2 solution (ν ~ 1e5) their eigenvalues span 1e-8 to 7e10,
+            # and PIQP through cvxpy called such a QP infeasible that native PIQP solves in 14 iterations.
             qp_data, Ps, _ = self._assemble(-self.ev.g, mirror=True)
             sol = qp.solve(qp_data)
             self.t_qp += sol.time_s
