@@ -1,5 +1,5 @@
 """FATROP (CasADi nlpsol) against IPOPT: single solves on every built-in scenario, the closed loop,
-Theorem 1's ν, the stage structure it is given, its bounds and its options."""
+Theorem 1's ν, the stage structure it is given, its bounds, the warm ν it takes as weight and its options."""
 
 import casadi as ca
 import numpy as np
@@ -123,6 +123,38 @@ def test_closed_loop_paper_ws_matches_ipopt():
     assert 0 < step["stat_solver_s"] <= step["solve_time_s"] and step["stat_build_s"] == 0.0
 
 
+def test_warm_lo_stage2_takes_nu_as_weight_and_reports_the_problems_nu(reference):
+    """LO stage 2 as the controller starts it: the stage-1 minimiser with the stage-2 multipliers.
+
+    ν̂ = nu_shift·ν goes into the weights; the kept pass reports ν = ν̂ + μ, IPOPT's ν, and J2.
+    A ν̂ above the solution's ν leaves J1 ≤ δ inactive: that pass is not kept, the plain one is.
+    """
+    pb, z0, P, cold, ws, r_ws, r1, lo, r2 = reference("paper-lo")
+    assert r2.nu[0] > 1e-6
+    solver = make_solver("fatrop", TIGHT)
+    warm = Guess(r1.Z, r1.U, r2.lam_dyn, r2.lam_u, r2.lam_z, r2.nu)
+    f = solver.solve(pb.ocp, z0, P, lo, warm)
+    assert_agrees(pb, z0, P, lo, f, r2)
+    assert f.stats["passes"] == 1 and f.J[0] <= lo.bounds[0][1] * (1 + 1e-12)
+    assert f.objective == pytest.approx(f.J[1], rel=1e-15)  # J2 alone: the weight ν̂ is not in it
+    np.testing.assert_allclose(f.nu, r2.nu, rtol=1e-5)
+    over = solver.solve(pb.ocp, z0, P, lo, Guess(r1.Z, r1.U, r2.lam_dyn, r2.lam_u, r2.lam_z, 10 * r2.nu))
+    plain = make_solver("fatrop", {**TIGHT, "nu_shift": 0.0}).solve(pb.ocp, z0, P, lo, warm)
+    assert over.stats["passes"] == 2 and plain.stats["passes"] == 1
+    assert over.success and over.iterations > plain.iterations  # both passes counted
+    np.testing.assert_array_equal(over.U, plain.U)
+    np.testing.assert_array_equal(over.nu, plain.nu)
+
+
+def test_closed_loop_lo_at_n20_has_no_failed_steps():
+    """paper-lo at N = 20: from ν = 0 the warm LO stage 2 failed (Line_Search_Failed at steps 19 and 29 of 60;
+    at N ≥ 25 FATROP's restoration phase then hangs); with the warm ν as weight every step succeeds."""
+    log = run_closed_loop(problem_for("paper-lo", horizon=20), make_solver("fatrop"), steps=60)
+    failed = [(k, r["status"]) for k, r in enumerate(log.rows[:-1]) if not r["success"]]
+    assert failed == []
+    assert log.status == "completed"
+
+
 def test_theorem1_case1_nu_agrees_with_ipopt():
     pb = problem_for("paper-lo")
     ref = theorem1_case(pb, make_solver("ipopt", TIGHT), 1000.0)
@@ -173,6 +205,8 @@ def test_options_are_validated_and_failures_are_statuses():
         make_solver("fatrop", {"mu_init": 0.0})
     with pytest.raises(ScenarioError, match="solver.max_iter"):
         make_solver("fatrop", {"max_iter": 0})
+    with pytest.raises(ScenarioError, match="solver.nu_shift"):
+        make_solver("fatrop", {"nu_shift": 1.0})
     pb = problem_for("paper-lo")
     z0, P, cold = pb.start()
     solver = make_solver("fatrop", {"max_iter": 3})

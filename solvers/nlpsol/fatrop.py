@@ -23,30 +23,57 @@ Three things of the interface shape the solve:
 * CasADi's FATROP takes no initial multipliers (and builds its solver anew at every call): a
   warm start is the previous primal solution with a smaller initial barrier (``warm_mu_init``).
   It has no wall-time option either: ``time_limit`` is applied to the solve's duration after
-  it returns (status ``timeout``); the solve itself is bounded by ``max_iter`` only.
+  it returns (status ``timeout``, both passes below together); the solve itself is bounded by
+  ``max_iter`` only.
+
+**A warm ν through the objective** (:meth:`FatropSolver.solve`). LO stage 2 starts at the stage-1
+minimiser, where J_1 ≤ δ is degenerate (its linearisation hardly binds) and its multiplier in
+the NLP, s_f·ν/σ, is large (10³ to 10⁹). Started from ν = 0, FATROP's first Newton steps miss
+ν∇²J_1: they leave J_1 ≤ δ by orders of magnitude (inf_pr 10⁻³ → 10²), and the filter line
+search and the restoration phase fail: Line_Search_Failed on 10 of 100 steps of paper-lo at
+N = 20, 9 of the first 20 at N = 40, and the restoration phase then never returns (N = 25 to 40,
+and N = 10 with ε_rel = 0.1 or ε = 0.1, 1, within 100 steps). IPOPT gets the previous ν from
+lam_g0 and solves them all; FATROP ignores lam_g0, and warm_mu_init = 0.1, bound_push = 10⁻⁶ or
+lam_max = 10¹² do not cure it. It gets ν as weight instead: a warm solve with bounded objectives
+and a previous ν > 0 first minimises f + ν̂ᵀJ_bounded, ν̂ = ``nu_shift``·ν, under the same
+constraints. Its Lagrangian is the problem's with ν = ν̂ + μ (μ: the multiplier it returns), so
+its KKT point is the problem's, up to a complementarity ν·(δ − J) = (1 + ν̂/μ)·μ·(δ − J): that
+pass is kept where it succeeded with ν̂ ≤ ``SHIFT_KEPT``·μ (the bound active, the
+complementarity at most eleven times FATROP's own), ν = ν̂ + μ reported; stage 2 then takes
+10 to 25 iterations instead of 50 to 200. Otherwise (a failure, or ν fell below ν̂ and the bound
+left its limit) the problem is solved as it is from the same start: stat ``passes`` = 2, the
+second pass's result with both passes' time, iterations and timing statistics.
+
+LO with ε = 0 (δ = J1*) stays ill-posed: J_1 ≤ J1* has no interior and in general no finite ν
+(IPOPT's grows from 6·10⁴ to 4·10¹⁰ over 30 steps of the fuzz's case); FATROP fails about half
+of those steps (29 of 30 from ν = 0), IPOPT a sixth.
 
 ``jit``: the NLP's functions as compiled C, cached on disk (solvers/nlpsol/jit.py).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
 
 from problems.errors import ScenarioError
-from problems.ocp import OCP
+from problems.ocp import OCP, Guess, Scalarization
 from problems.validate import flag, integer, number, tolerance
 from solvers.nlpsol.build import NLP, multiple_shooting
 from solvers.nlpsol.jit import compiled_nlpsol
 from solvers.nlpsol.solver import STATS, Built, NlpsolSolver
 from solvers.options import Options, option
 from solvers.registry import Backend, Capabilities, Stat, register
+from solvers.result import SolveResult
 
 # FATROP's bound relaxation (not an option in the FATROP that CasADi ships), as IPOPT's:
 # b ∓ min(RELAX·max(1, |b|), RELAX_CAP), the cap being its constr_viol_tol (default 1e-4).
 RELAX, RELAX_CAP = 1e-8, 1e-4
+# The weighted pass is kept where ν̂ ≤ SHIFT_KEPT·μ: ν (δ − J) is then at most 1 + SHIFT_KEPT times
+# the complementarity FATROP reached on μ (module docstring, "A warm ν through the objective").
+SHIFT_KEPT = 10.0
 RETURN_FLAGS = {0: "Success", 1: "Maximum_Iterations_Exceeded", 2: "Stop_At_Acceptable_Point",
                 3: "Local_Infeasibility", 4: "Line_Search_Failed", 5: "Error_In_Step_Computation"}
 
@@ -58,6 +85,13 @@ def _mu(key: str, value: object) -> float:
     return value
 
 
+def _fraction(key: str, value: object) -> float:
+    value = number(key, value)
+    if not 0.0 <= value < 1.0:
+        raise ScenarioError(key, f"must be in [0, 1), got {value:g}")
+    return value
+
+
 @dataclass(frozen=True)
 class FatropOptions(Options):
     tol: float = option(1e-8, tolerance, "FATROP's overall KKT tolerance")
@@ -66,11 +100,52 @@ class FatropOptions(Options):
     mu_init: float = option(0.1, _mu, "initial barrier parameter of a cold start (IPOPT's default)")
     warm_mu_init: float = option(1e-4, _mu, "initial barrier parameter of a warm start (previous primal solution)")
     warm_start: bool = option(True, flag, "start from a previous solution with warm_mu_init")
+    nu_shift: float = option(0.5, _fraction,
+                             "fraction of a warm start's ν that a bounded objective first gets as weight (0: none)")
     jit: bool = option(False, flag, "the NLP's functions and derivatives as compiled C (cached on disk)")
 
 
 class FatropSolver(NlpsolSolver):
     """FATROP on the stage-structured NLP."""
+
+    def solve(self, ocp: OCP, x0: np.ndarray, P: np.ndarray, scal: Scalarization, guess: Guess) -> SolveResult:
+        """The solve; a warm one with bounded objectives and a previous ν > 0 first with ν̂ as weight."""
+        shift = self._shift(scal, guess)
+        if shift is None:
+            return self._counted(super().solve(ocp, x0, P, scal, guess), 1)
+        weights = np.array(scal.weights, dtype=float)
+        weights[[j for j, _ in scal.bounds]] += shift
+        first = super().solve(ocp, x0, P, replace(scal, weights=tuple(weights)), guess)
+        if first.success and len(first.nu) and np.all(shift <= SHIFT_KEPT * first.nu):
+            first.nu = first.nu + shift
+            first.objective = float(np.dot(scal.weights, first.J))
+            return self._counted(first, 1)
+        if first.status == "timeout":
+            return self._counted(first, 1)
+        second = super().solve(ocp, x0, P, scal, guess)
+        second.solve_time_s += first.solve_time_s
+        second.iterations += first.iterations
+        for key in ("solver_s", "eval_s", "riccati_s", "build_s"):
+            if key in first.stats and key in second.stats:
+                second.stats[key] += first.stats[key]
+        limit = self.options["time_limit"]
+        if limit > 0 and second.solve_time_s > limit:
+            second.status, second.success = "timeout", False
+        return self._counted(second, 2)
+
+    def _shift(self, scal: Scalarization, guess: Guess) -> np.ndarray | None:
+        """ν̂ of the bounded objectives for this solve, or None where there is none to move."""
+        if not scal.bounds or self.options["nu_shift"] == 0.0 or not self._warm(guess) or guess.nu is None:
+            return None
+        nu = np.asarray(guess.nu, dtype=float)
+        if nu.shape != (len(scal.bounds),) or not np.all(np.isfinite(nu)) or not np.any(nu > 0):
+            return None
+        return self.options["nu_shift"] * np.maximum(nu, 0.0)
+
+    @staticmethod
+    def _counted(result: SolveResult, passes: int) -> SolveResult:
+        result.stats = {**result.stats, "passes": float(passes)}
+        return result
 
     def _build(self, ocp: OCP, bounded: tuple[int, ...], warm: bool) -> tuple[ca.Function, NLP, None]:
         nlp = multiple_shooting(ocp, bounded, running_sums=True, objective_scaling=True)
@@ -133,5 +208,7 @@ register(Backend(
                               terminal_inequality=True),
     agreement_tol=1e-6,
     unavailable=_unavailable,
-    stats={**STATS, "riccati_s": Stat("s", "FATROP's search-direction time: the Riccati factorisation and solves")},
+    stats={**STATS, "riccati_s": Stat("s", "FATROP's search-direction time: the Riccati factorisation and solves"),
+           "passes": Stat("-", "FATROP runs in the solve: 2 where a warm bounded one with ν̂ as weight was not kept "
+                               "and the problem was solved as it is (times and iterations: both runs')")},
 ))
