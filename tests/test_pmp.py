@@ -162,14 +162,18 @@ def test_nan_state_is_a_failure_status(name):
     assert not r.success and r.status
 
 
-def test_state_bounds_are_unsupported():
+def test_state_bounds_are_barriers():
+    """ṡ's bounds of the path dynamics (39): log-barriers on the states (tests/test_pmp_state_bounds.py)."""
     from dataclasses import replace
 
     pb = problem_for("paper-ws")
     pb = problem_for("paper-ws", conventions=replace(pb.scenario.conventions, path_dynamics="second-order"))
     z0, P, cold = pb.start()
-    r = make_solver("pmp-newton").solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)
-    assert not r.success and r.status == "unsupported: state bounds"
+    scal = Scalarization((0.5, 0.5))
+    r = make_solver("pmp-newton").solve(pb.ocp, z0, P, scal, cold)
+    ref = make_solver("ipopt", TIGHT).solve(pb.ocp, z0, P, scal, cold)
+    assert r.success and ref.success, r.status
+    assert abs(r.objective - ref.objective) <= 1e-3 * max(1.0, abs(ref.objective))
 
 
 def test_cached_sweeps_let_the_problem_go():

@@ -2,7 +2,8 @@
 
 pmp-newton passes a solve when its objective is within its record's agreement_tol (1e-3, the
 barrier's bias) of IPOPT's at tol 1e-10, or lower at a point whose KKT residual by bench/kkt.py
-is within that tolerance. Problems with state bounds are outside its capabilities (skipped).
+is within that tolerance. State bounds are log-barriers, terminal sets an augmented Lagrangian
+(solvers.pmp.states); the terminal scenarios' nine solves measured within 9.4e-8 of IPOPT.
 
 The causes: Newton's diagonal shift scaled by the largest diagonal entry (the barrier's γ/gap²)
 made it a steepest descent that stalled (the Newton step is now the Riccati recursion's, exact or

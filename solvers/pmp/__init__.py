@@ -76,17 +76,23 @@ outer loop: minimise Φ + Σ_j (max(0, ν_j + ρ(J_j − δ_j))² − ν_j²)/(2
 barrier biases it by O(γ) relative to the exactly constrained problem's. Both methods use
 Newton here (no continuation of the AL problem), warm-started at γ from a guess with costates.
 
-State bounds: the paper's PMP has input bounds only. An OCP with a finite state bound
-(lbx, ubx, or a terminal set; e.g. the path dynamics (39)) is not supported: the solve
-returns success=False with status "unsupported: state bounds".
+State bounds (solvers.pmp.states; the paper's PMP has input bounds only): an inequality bound on
+z_k (k = 1 … N, e.g. ṡ of the path dynamics (39)) is a log-barrier term of ℓ_k (E for z_N), in the
+costates, H_ω and the Riccati blocks alike; the line search rejects a trial whose rollout leaves
+the interior, and a start outside is solved with a relaxed barrier until an iterate is inside. An
+equality (lb = ub: the terminal set ξ̃_N = 0 of (27)) is an augmented-Lagrangian term μᵀg + (ρ_x/2)‖g‖²
+in the AL loop below (``al_rho_states``, ``al_tol``); C/GMRES updates μ ← μ + ρ_x g once per step.
+A terminal inequality g(z_N) ≤ 0 returns "unsupported: terminal inequality".
 
 Result multipliers, in the IPOPT backend's convention (L = f + λ_gᵀ (z_{k+1} − h(z_k, u_k))
 + λ_0ᵀ(z_0 − x̂)): lam_dyn = −λ (row k = −λ_k, k = 0 … N); lam_u = the barrier-implied
 bound multipliers γ/(ubu − u) − γ/(u − lbu) (> 0 near the upper bound, < 0 near the
-lower); lam_z = 0. stats: "stationarity" = ‖H_ω‖∞ at the returned U (γ as solved),
+lower); lam_z the same for the state barriers, μ on the state equalities (0 without state
+bounds). stats: "stationarity" = ‖H_ω‖∞ at the returned U (γ as solved),
 "gamma", and for C/GMRES "gmres_iterations" (k) and "gmres_residual" (‖b − F_U ΔU‖ reached).
 
-Modules: bounds (the input bounds and the barrier's terms), functions (the compiled sweeps),
+Modules: bounds (the input bounds and the barrier's terms), states (the state bounds' terms),
+functions (the compiled sweeps),
 riccati (the structured Newton step), newton (Newton and the barrier homotopy), augmented (the AL loop), cgmres (the update),
 solver (the backend object). This module holds the backend records.
 """
@@ -137,11 +143,13 @@ class PMPOptions(Options):
     jit: bool = option(True, flag, "compile Newton's stage blocks and Riccati recursion, and C/GMRES's update, to C "
                                    "(the virtual machine without a compiler)")
     al_rho: float = option(1e-2, lambda k, v: number(k, v, positive=True), "initial AL penalty ρ (×10 on slow progress)")
-    al_tol: float = option(1e-9, tolerance, "AL stopping tolerance on the objective bounds")
+    al_tol: float = option(1e-9, tolerance, "AL stopping tolerance on the objective bounds and the state equalities")
+    al_rho_states: float = option(1e6, lambda k, v: number(k, v, positive=True),
+                                  "initial AL penalty ρ_x of the state equalities (terminal sets; ×10 on slow progress)")
     al_max_outer: int = option(100, lambda k, v: integer(k, v, 1, 100_000), "AL outer iterations")
 
 
-_PMP_CAPABILITIES = Capabilities(objective_bounds=True, state_bounds=False, multipliers=True, rti=False)
+_PMP_CAPABILITIES = Capabilities(objective_bounds=True, state_bounds=True, multipliers=True, rti=False)
 _BARRIER = "solves the log-barrier approximation (17) with γ = 1e-4: objective O(γ) above the exact problem's"
 STATS = {"stationarity": Stat("-", "‖H_ω‖∞ at the returned U (γ as solved)"), "gamma": Stat("-", "barrier weight γ")}
 register(Backend(

@@ -1,8 +1,16 @@
-"""Objective bounds J_j ≤ δ_j (LO stage 2, (18b)) for the PMP backends: an augmented-Lagrangian outer loop.
+"""Objective bounds J_j ≤ δ_j (LO stage 2, (18b)) and state equalities (the terminal set (27)) for the PMP
+backends: an augmented-Lagrangian outer loop (the method of multipliers).
 
-Minimise Φ + Σ_j (max(0, ν_j + ρ(J_j − δ_j))² − ν_j²)/(2ρ) by Newton, then
+Objective bounds: minimise Φ + Σ_j (max(0, ν_j + ρ(J_j − δ_j))² − ν_j²)/(2ρ) by Newton, then
 ν_j ← max(0, ν_j + ρ(J_j − δ_j)), until |max(J_j − δ_j, −ν_j/ρ)| ≤ ``al_tol``·max(1, |δ_j|);
 ρ starts at ``al_rho`` and grows ×10 whenever that violation falls by less than 4×.
+
+State equalities lb = ub = z̄ (ξ̃_N = 0 in the error coordinates; a log-barrier cannot express them):
+Φ gains μᵀg + (ρ_x/2)‖g‖², g = z − z̄ (solvers.pmp.states), then μ ← μ + ρ_x g, until
+‖g‖∞ ≤ ``al_tol``·max(1, |z̄|) (1e-9: the terminal states within 1e-9 of the set move the objective by
+~1e-9·|μ| ~ 1e-5, 1e-10 relative, far below the barrier's bias); ρ_x starts at ``al_rho_states`` and
+grows ×10 alike. μ starts from the guess's lam_z (the previous solve's, shifted) where it has one.
+Both sets are updated after each inner solve, which stops when both are within tolerance.
 """
 
 from __future__ import annotations
@@ -22,26 +30,38 @@ SLOW = 0.25  # a violation that falls by less than this factor stiffens the pena
 
 
 def augmented_lagrangian(fun: Functions, U: np.ndarray, theta: Theta, guess: Guess, o: "PMPOptions") -> tuple:
-    """Method of multipliers on J_j ≤ δ_j (18b), ν from the guess (the previous stage-2 solve)."""
+    """Method of multipliers on J_j ≤ δ_j (18b) and z = z̄, ν and μ from the guess (the previous solve)."""
     nu0 = guess.nu if guess.nu is not None and len(guess.nu) == len(theta.delta) else np.zeros(len(theta.delta))
     theta.nu = np.maximum(0.0, np.asarray(nu0, float))
     theta.rho = o.al_rho
+    states = fun.states
+    if states.equalities:
+        theta.mu = states.initial_multipliers(guess.lam_z, len(theta.x0))
+        theta.rho_x = o.al_rho_states
     total = 0
     cold = guess.lam_dyn is None
     scale = np.maximum(1.0, np.abs(theta.delta))
-    previous = np.inf
+    previous = previous_x = np.inf
     for _ in range(o.al_max_outer):
         U, status, iters, ok = newton_homotopy(fun, U, theta, o, cold)
         total += iters
         cold = False
         if not ok:
             return U, status, total, False
-        g = fun.objectives(U, theta)[list(fun.bounded)] - theta.delta
-        violation = float(np.max(np.abs(np.maximum(g, -theta.nu / theta.rho)) / scale))
-        theta.nu = np.maximum(0.0, theta.nu + theta.rho * g)
-        if violation <= o.al_tol:
+        violation = violation_x = 0.0
+        if fun.bounded:
+            g = fun.objectives(U, theta)[list(fun.bounded)] - theta.delta
+            violation = float(np.max(np.abs(np.maximum(g, -theta.nu / theta.rho)) / scale))
+            theta.nu = np.maximum(0.0, theta.nu + theta.rho * g)
+        if states.equalities:
+            Z = fun.residual(U, theta, o.gamma)[2]
+            violation_x = states.violation(Z)
+            theta.mu = theta.mu + theta.rho_x * states.residual(Z).T
+        if violation <= o.al_tol and violation_x <= o.al_tol:
             return U, "converged", total, True
         if violation > SLOW * previous:  # too slow: a stiffer penalty
             theta.rho *= 10.0
-        previous = violation
+        if violation_x > SLOW * previous_x:
+            theta.rho_x *= 10.0
+        previous, previous_x = violation, violation_x
     return U, "maximum outer iterations", total, False

@@ -46,15 +46,19 @@ class Continuation:
         self.compiled = self._call.compiled  # False: no C compiler, CasADi's virtual machine runs it
         self.krylov_dim = krylov_dim
         self._shapes = {"u_next": (ocp.nu, ocp.N), "F": (ocp.nu, ocp.N), "lam_u": (ocp.nu, ocp.N)}
+        self._mu_shape = (ocp.nx, ocp.N)
 
     def __call__(self, U: np.ndarray, x0: np.ndarray, P: np.ndarray, c: np.ndarray, F_prev: np.ndarray,
-                 D: np.ndarray, gamma: float, zeta_dt: float, h: float) -> Update:
+                 D: np.ndarray, gamma: float, zeta_dt: float, h: float, mu: np.ndarray | None = None,
+                 rho_x: float = 1.0) -> Update:
         """One update from the shifted guess U (nu, N) with the data (x̂, P (np × N+1), c).
 
         F_prev: the previous update's residual (any shape, read column-major, i.e. stage by stage);
-        D: the model curvature of the preconditioner, the same layout; ζΔt, h as in the options.
+        D: the model curvature of the preconditioner, the same layout; ζΔt, h as in the options;
+        μ (nx × N), ρ_x: the state equalities' multipliers and penalty (solvers.pmp.states), μ = 0 by default.
         """
-        out = dict(zip(OUTPUTS, self._call(U, x0, P, c, F_prev, D, gamma, zeta_dt, h)))
+        mu = np.zeros(self._mu_shape) if mu is None else mu
+        out = dict(zip(OUTPUTS, self._call(U, x0, P, c, F_prev, D, gamma, zeta_dt, h, mu, rho_x)))
         for key, shape in self._shapes.items():
             out[key] = out[key].reshape(shape, order="F")
         return Update(out["u_next"], out["F"], float(out["Phi"][0, 0]), out["Z"], out["Lam"], out["J"].ravel(),

@@ -1,11 +1,15 @@
 """One C/GMRES continuation update (Ohtsuka) as a single CasADi function, built from the OCP contract.
 
-Inputs (u, x̂, P, c, F_{t−1}, D, γ, ζΔt, h): u = vec U the guess (the previous solution shifted by
+Inputs (u, x̂, P, c, F_{t−1}, D, γ, ζΔt, h, μ, ρ_x): u = vec U the guess (the previous solution shifted by
 one stage), θ = (x̂, P, c) the current data, F_{t−1} the previous residual, D the kept model
 curvature (a diagonal), γ the barrier weight, ζΔt the continuation gain times the period, h the
-difference step. With the stationarity residual (17e)
+difference step, μ, ρ_x the state equalities' multipliers and penalty. With the stationarity residual (17e)
 
-    F(u) = F_model(u) − γ ∇(b1 + b2)(u),   F_model = ∇_u Σ_i c_i J_i by the sweeps (17a), (17c), (17d),
+    F(u) = F_model(u) − γ ∇(b1 + b2)(u),   F_model = ∇_u (Σ_i c_i J_i + the state bounds' terms) by the
+                                           sweeps (17a), (17c), (17d),
+
+the state bounds' terms (solvers.pmp.states: log-barriers on z_k, the AL of the terminal set) being
+part of the model (their curvature is in D and in the difference products, as the costs' is),
 
 GMRES(k) solves
 
@@ -29,6 +33,7 @@ import casadi as ca
 import numpy as np
 
 from problems.ocp import OCP
+from solvers.pmp.states import StateBounds, state_terms
 
 TINY = 1e-300  # a norm floor that keeps a breakdown (a zero vector) from dividing by zero
 BIG = 1e300  # the "gap" of an infinite bound in the fraction-to-boundary clip
@@ -60,17 +65,20 @@ def _terminal_gradient(ocp: OCP) -> ca.Function:
     return ca.Function("E_grad", [z, p, c], [ca.gradient(E, z)])
 
 
-def sweeps(ocp: OCP) -> tuple[ca.Function, ca.Function]:
+def sweeps(ocp: OCP, states: StateBounds | None = None) -> tuple[ca.Function, ca.Function]:
     """(model, full): (vec U, x̂, P, c) → vec F_model, and → (vec F_model, Z, Λ, J).
 
     The forward sweep (17a), (17d) and the exact discrete adjoint (17c): F_model = ∇_u Σ_i c_i J_i,
     stage by stage ∇_u ℓ_k + (∂h/∂u)ᵀ λ_{k+1}, is H_ω (17e) without the barrier term. The difference
     products need F_model alone (a called function evaluates all its outputs, and J costs a third
-    of a sweep more).
+    of a sweep more). With ``states``, both take (γ, μ, ρ_x) after c, the state bounds' terms at
+    z_k add their gradients to λ_k (solvers.pmp.states.state_terms), and ``full`` also returns
+    their sum in Φ.
     """
     N, nx, nu = ocp.N, ocp.nx, ocp.nu
     u = ca.SX.sym("u", nu * N)
     x0, P, c = ca.SX.sym("x0", nx), ca.SX.sym("P", ocp.np_stage, N + 1), ca.SX.sym("c", len(ocp.objectives))
+    gamma, mu, rho = ca.SX.sym("gamma"), ca.SX.sym("mu", nx, N), ca.SX.sym("rho_x")
     U = ca.reshape(u, nu, N)
     Z = [x0]
     for k in range(N):
@@ -78,16 +86,30 @@ def sweeps(ocp: OCP) -> tuple[ca.Function, ca.Function]:
     Zm = ca.horzcat(*Z)
     J = ca.vertcat(*ocp.objective_expressions(Zm, U, P))
     stage, terminal = _stage_gradient(ocp), _terminal_gradient(ocp)
+    terms = state_terms(states) if states is not None else [None] * (N + 1)
+    Phi_x = ca.SX(0)
+
+    def bounded(k: int, lam: ca.SX) -> ca.SX:  # z_k's bounds (k ≥ 1): their gradient in λ_k
+        nonlocal Phi_x
+        if terms[k] is None:
+            return lam
+        value, grad = terms[k](Z[k], gamma, 0, mu[:, k - 1], rho)  # never relaxed
+        Phi_x += value
+        return lam + grad
+
     lams = [None] * (N + 1)
-    lams[N] = terminal(Z[N], P[:, N], c)
+    lams[N] = bounded(N, terminal(Z[N], P[:, N], c))
     Hu = [None] * N
     for k in reversed(range(N)):
-        lams[k], Hu[k] = stage(Z[k], U[:, k], lams[k + 1], P[:, k], c, *[ob.stage_weight[k] for ob in ocp.objectives])
+        gz, Hu[k] = stage(Z[k], U[:, k], lams[k + 1], P[:, k], c, *[ob.stage_weight[k] for ob in ocp.objectives])
+        lams[k] = gz if k == 0 else bounded(k, gz)
     ins, names = [u, x0, P, c], ["u", "x0", "P", "c"]
-    F = ca.vertcat(*Hu)
-    return (ca.Function("pmp_model", ins, [F], names, ["F_model"], {"cse": True}),
-            ca.Function("pmp_sweeps", ins, [F, Zm, ca.horzcat(*lams), J], names, ["F_model", "Z", "Lam", "J"],
-                        {"cse": True}))
+    outs, out_names = [ca.vertcat(*Hu), Zm, ca.horzcat(*lams), J], ["F_model", "Z", "Lam", "J"]
+    if states is not None:
+        ins, names = ins + [gamma, mu, rho], names + ["gamma", "mu", "rho_x"]
+        outs, out_names = outs + [Phi_x], out_names + ["Phi_states"]
+    return (ca.Function("pmp_model", ins, outs[:1], names, out_names[:1], {"cse": True}),
+            ca.Function("pmp_sweeps", ins, outs, names, out_names, {"cse": True}))
 
 
 def _arnoldi(jvp: Callable[[ca.MX], ca.MX], b: ca.MX, k: int) -> tuple[list, list, ca.MX]:
@@ -168,24 +190,26 @@ def gmres_update(F_model: Callable[[ca.MX], ca.MX], u: ca.MX, F_prev: ca.MX, D: 
 
 
 def continuation_update(ocp: OCP, k: int, fraction: float) -> ca.Function:
-    """(u, x̂, P, c, F_prev, D, γ, ζΔt, h) → OUTPUTS at u⁺: the whole C/GMRES(k) update (module docstring).
+    """(u, x̂, P, c, F_prev, D, γ, ζΔt, h, μ, ρ_x) → OUTPUTS at u⁺: the whole C/GMRES(k) update (module docstring).
 
     ``fraction``: the fraction-to-boundary rule's share of a gap that a component may close.
     """
     N, nu = ocp.N, ocp.nu
     n = nu * N
-    model, full = sweeps(ocp)
+    model, full = sweeps(ocp, StateBounds(ocp))
     u = ca.MX.sym("u", n)
     x0, P, c = ca.MX.sym("x0", ocp.nx), ca.MX.sym("P", ocp.np_stage, N + 1), ca.MX.sym("c", len(ocp.objectives))
     F_prev, D = ca.MX.sym("F_prev", n), ca.MX.sym("D", n)
     gamma, zeta_dt, h = ca.MX.sym("gamma"), ca.MX.sym("zeta_dt"), ca.MX.sym("h")
+    mu, rho = ca.MX.sym("mu", ocp.nx, N), ca.MX.sym("rho_x")
     lbu, ubu = np.asarray(ocp.lbu, float), np.asarray(ocp.ubu, float)
-    u_new, res = gmres_update(lambda v: model(v, x0, P, c), u, F_prev, D, gamma, zeta_dt, h, lbu, ubu, k, fraction)
-    Fm, Z, Lam, J = full(u_new, x0, P, c)
+    u_new, res = gmres_update(lambda v: model(v, x0, P, c, gamma, mu, rho), u, F_prev, D, gamma, zeta_dt, h, lbu, ubu,
+                              k, fraction)
+    Fm, Z, Lam, J, Phi_x = full(u_new, x0, P, c, gamma, mu, rho)
     lo, hi, has_lb, has_ub = _gaps(u_new, lbu, ubu)
     lam_u = gamma * (has_ub / hi - has_lb / lo)  # −γ ∇(b1 + b2) at u⁺, IPOPT's sign for the bound multipliers
     F = Fm + lam_u
-    Phi = ca.dot(c, J) - gamma * ca.sum1(has_lb * ca.log(lo) + has_ub * ca.log(hi))
-    return ca.Function("cgmres_update", [u, x0, P, c, F_prev, D, gamma, zeta_dt, h],
+    Phi = ca.dot(c, J) - gamma * ca.sum1(has_lb * ca.log(lo) + has_ub * ca.log(hi)) + Phi_x
+    return ca.Function("cgmres_update", [u, x0, P, c, F_prev, D, gamma, zeta_dt, h, mu, rho],
                        [u_new, F, Phi, Z, Lam, J, res, ca.norm_inf(F), lam_u],
-                       ["u", "x0", "P", "c", "F_prev", "D", "gamma", "zeta_dt", "h"], list(OUTPUTS))
+                       ["u", "x0", "P", "c", "F_prev", "D", "gamma", "zeta_dt", "h", "mu", "rho_x"], list(OUTPUTS))

@@ -3,8 +3,10 @@
 States by the forward sweep (17a) from z_0 = x̂ (17d); costates by the exact discrete
 adjoint of h from λ_N = ∇E(z_N) (17c); stationarity H_ω,k = ∇_u ℓ_k + (∂h/∂u)ᵀ λ_{k+1}
 − γ ∇(b1 + b2) (17e). The objective bounds enter through the augmented Lagrangian: the
-weight of J_j becomes c_j + max(0, ν_j + ρ(J_j − δ_j)). The functions hold the bounds and
-compiled CasADi functions, never the OCP: they are cached per OCP (solvers.compiled.per_ocp).
+weight of J_j becomes c_j + max(0, ν_j + ρ(J_j − δ_j)). State bounds (solvers.pmp.states) are
+terms of ℓ_k and E at z_k, k = 1 … N: the costates take their gradients, H_zz,k and E_zz their
+curvature. The functions hold the bounds and compiled CasADi functions, never the OCP: they are
+cached per OCP (solvers.compiled.per_ocp).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from problems.ocp import OCP
 from solvers.compiled import Compiled
 from solvers.pmp.bounds import InputBounds
 from solvers.pmp.riccati import PIVOT_FLOOR, StageBlocks, hessian_diagonal, riccati_solve
+from solvers.pmp.states import StateBounds, state_terms
 
 
 def _barrier(u: ca.SX, lb: np.ndarray, ub: np.ndarray) -> ca.SX:
@@ -33,24 +36,29 @@ def _squares(r: ca.SX, W) -> ca.SX:
 
 
 class Theta:
-    """The data of one solve: x̂, P (np × N+1), weights c, bounds δ, AL multipliers ν and penalty ρ."""
+    """The data of one solve: x̂, P (np × N+1), weights c, bounds δ, AL multipliers ν and penalty ρ;
+    the state equalities' multipliers μ (nx × N, z_1 … z_N) and penalty ρ_x, the state barrier's relaxation δ."""
 
     def __init__(self, x0: np.ndarray, P: np.ndarray, c: np.ndarray, delta: np.ndarray) -> None:
         self.x0, self.P, self.c, self.delta = x0, P, c, delta
         self.nu = np.zeros(len(delta))
         self.rho = 1.0
+        self.mu = np.zeros((len(x0), P.shape[1] - 1))
+        self.rho_x = 1.0
+        self.relax = 0.0
         self.deadline = np.inf  # perf_counter time past which Newton stops with "timeout" (option time_limit)
 
     def args(self, gamma: float) -> list:
-        return [self.x0, self.P, self.c, gamma, self.delta, self.nu, self.rho]
+        return [self.x0, self.P, self.c, gamma, self.delta, self.nu, self.rho, self.mu, self.rho_x, self.relax]
 
 
 def _symbols(ocp: OCP, n_bounded: int) -> SimpleNamespace:
-    """The inputs of every sweep: U, x̂, P, c, γ, δ, ν, ρ."""
+    """The inputs of every sweep: U, x̂, P, c, γ, δ, ν, ρ, μ, ρ_x and the state barrier's relaxation."""
     N, nx, nu, n_obj = ocp.N, ocp.nx, ocp.nu, len(ocp.objectives)
     return SimpleNamespace(U=ca.SX.sym("U", nu, N), x0=ca.SX.sym("x0", nx), P=ca.SX.sym("P", ocp.np_stage, N + 1),
                            c=ca.SX.sym("c", n_obj), gamma=ca.SX.sym("gamma"), delta=ca.SX.sym("delta", n_bounded),
-                           nu=ca.SX.sym("nu", n_bounded), rho=ca.SX.sym("rho"))
+                           nu=ca.SX.sym("nu", n_bounded), rho=ca.SX.sym("rho"), mu=ca.SX.sym("mu", nx, N),
+                           rho_x=ca.SX.sym("rho_x"), relax=ca.SX.sym("relax"))
 
 
 def _forward(ocp: OCP, bounded: tuple[int, ...], bounds: InputBounds, s: SimpleNamespace) -> tuple:
@@ -74,7 +82,11 @@ def _forward(ocp: OCP, bounded: tuple[int, ...], bounds: InputBounds, s: SimpleN
     barrier = 0
     for k in range(ocp.N):
         barrier += _barrier(s.U[:, k], bounds.lbu, bounds.ubu)
-    return Z, J, c_eff, ca.dot(s.c, J) + al - s.gamma * barrier
+    Phi = ca.dot(s.c, J) + al - s.gamma * barrier
+    for k, term in enumerate(state_terms(bounds.states)):  # the state bounds' terms of ℓ_k and E
+        if term is not None:
+            Phi += term(Z[k], s.gamma, s.relax, s.mu[:, k - 1], s.rho_x)[0]
+    return Z, J, c_eff, Phi
 
 
 def _stage(ocp: OCP) -> SimpleNamespace:
@@ -103,19 +115,27 @@ def _gram(Jr: ca.SX, W) -> ca.SX:
     return ca.mtimes(Jr.T, ca.mtimes(ca.diag(W), Jr))
 
 
-def _adjoint(ocp: OCP, Z: list, s: SimpleNamespace, c_eff: ca.SX) -> tuple[ca.SX, ca.SX]:
-    """(∇_u ℓ_k + (∂h/∂u)ᵀ λ_{k+1} per column, Λ): costates (17c) by the exact discrete adjoint of h."""
+def _adjoint(ocp: OCP, Z: list, s: SimpleNamespace, c_eff: ca.SX, states: StateBounds) -> tuple[ca.SX, ca.SX]:
+    """(∇_u ℓ_k + (∂h/∂u)ᵀ λ_{k+1} per column, Λ): costates (17c) by the exact discrete adjoint of h.
+
+    The state bounds' terms at z_k (k = 1 … N) add their gradients to λ_k: the adjoint of Φ with them in ℓ_k, E.
+    """
     N, nx = ocp.N, ocp.nx
     st = _stage(ocp)
     dH = ca.gradient(st.H, ca.vertcat(st.z, st.u))  # one reverse sweep gives H_z and H_u
     stage = ca.Function("H_grad", [st.z, st.u, st.lam, st.p, st.w, *st.W], [dH[:nx], dH[nx:]], {"cse": True})
     terminal = ca.Function("E_grad", [st.z, st.p, st.w], [ca.gradient(st.E, st.z)], {"cse": True})
+    terms = state_terms(states)
+
+    def bounded(k: int, lam: ca.SX) -> ca.SX:
+        return lam if terms[k] is None else lam + terms[k](Z[k], s.gamma, s.relax, s.mu[:, k - 1], s.rho_x)[1]
+
     lams = [None] * (N + 1)
-    lams[N] = terminal(Z[N], s.P[:, N], c_eff)
+    lams[N] = bounded(N, terminal(Z[N], s.P[:, N], c_eff))
     Hu = [None] * N
     for k in reversed(range(N)):
         gz, gu = stage(Z[k], s.U[:, k], lams[k + 1], s.P[:, k], c_eff, *[ob.stage_weight[k] for ob in ocp.objectives])
-        lams[k] = gz
+        lams[k] = gz if k == 0 else bounded(k, gz)
         Hu[k] = gu  # the barrier part −γ ∇(b1 + b2) is added by the caller
     return ca.horzcat(*Hu), ca.horzcat(*lams)
 
@@ -123,7 +143,8 @@ def _adjoint(ocp: OCP, Z: list, s: SimpleNamespace, c_eff: ca.SX) -> tuple[ca.SX
 def _blocks(ocp: OCP, n_rhs: int) -> tuple[list, list, list]:
     """(inputs, blocks, steps) of the MX functions of Φ's Hessian by stages.
 
-    inputs: Z, U, Λ, P, c_eff, the barrier's curvature Γ (nu × N), right-hand sides R (nu × n_rhs·N);
+    inputs: Z, U, Λ, P, c_eff, the barrier's curvature Γ (nu × N), the state bounds' curvature C_z (nx × N+1, on
+    H_zz,k's and E_zz's diagonals: solvers.pmp.states), right-hand sides R (nu × n_rhs·N);
     blocks: H_zz, H_zu, H_uu + Γ_k, A, B per stage side by side, E_zz (solvers.pmp.riccati.StageBlocks);
     steps: the Riccati steps D = −(∇²Φ + E)⁻¹ R with their pivot ratio, exact and Gauss-Newton.
     One stage function of the Hamiltonian's second derivatives (and the Gauss-Newton ones) and the
@@ -133,23 +154,23 @@ def _blocks(ocp: OCP, n_rhs: int) -> tuple[list, list, list]:
     st = _stage(ocp)
     w = ca.vertcat(st.z, st.u)
     Hww = ca.hessian(st.H, w)[0]
-    curv = ca.SX.sym("curvature", nu)
-    Gamma = ca.diag(curv)
-    stage = ca.Function("pmp_stage_blocks", [st.z, st.u, st.lam, st.p, st.w, curv, *st.W],
-                        [Hww[:nx, :nx], Hww[:nx, nx:], Hww[nx:, nx:] + Gamma, ca.jacobian(st.h, st.z),
-                         ca.jacobian(st.h, st.u), st.G[:nx, :nx], st.G[:nx, nx:], st.G[nx:, nx:] + Gamma],
+    curv, curv_z = ca.SX.sym("curvature", nu), ca.SX.sym("state_curvature", nx)
+    Gamma, Gamma_z = ca.diag(curv), ca.diag(curv_z)
+    stage = ca.Function("pmp_stage_blocks", [st.z, st.u, st.lam, st.p, st.w, curv, curv_z, *st.W],
+                        [Hww[:nx, :nx] + Gamma_z, Hww[:nx, nx:], Hww[nx:, nx:] + Gamma, ca.jacobian(st.h, st.z),
+                         ca.jacobian(st.h, st.u), st.G[:nx, :nx] + Gamma_z, st.G[:nx, nx:], st.G[nx:, nx:] + Gamma],
                         {"cse": True})
-    terminal = ca.Function("pmp_terminal_block", [st.z, st.p, st.w], [ca.hessian(st.E, st.z)[0], st.GN],
-                           {"cse": True})
+    terminal = ca.Function("pmp_terminal_block", [st.z, st.p, st.w, curv_z],
+                           [ca.hessian(st.E, st.z)[0] + Gamma_z, st.GN + Gamma_z], {"cse": True})
     Z, U, Lam = ca.MX.sym("Z", nx, N + 1), ca.MX.sym("U", nu, N), ca.MX.sym("Lam", nx, N + 1)
     P, c = ca.MX.sym("P", ocp.np_stage, N + 1), ca.MX.sym("c", len(ocp.objectives))
-    C, R = ca.MX.sym("curvature", nu, N), ca.MX.sym("R", nu, n_rhs * N)
+    C, Cz, R = ca.MX.sym("curvature", nu, N), ca.MX.sym("state_curvature", nx, N + 1), ca.MX.sym("R", nu, n_rhs * N)
     W = [ca.DM(ob.stage_weight.T) for ob in ocp.objectives]  # (nr, N): stage k in column k
-    Hzz, Hzu, Huu, A, B, Gzz, Gzu, Guu = stage.map(N)(Z[:, :N], U, Lam[:, 1:], P[:, :N], c, C, *W)
-    Ezz, GN = terminal(Z[:, N], P[:, N], c)
+    Hzz, Hzu, Huu, A, B, Gzz, Gzu, Guu = stage.map(N)(Z[:, :N], U, Lam[:, 1:], P[:, :N], c, C, Cz[:, :N], *W)
+    Ezz, GN = terminal(Z[:, N], P[:, N], c, Cz[:, N])
     exact = riccati_solve(Hzz, Hzu, Huu, A, B, Ezz, R, N, n_rhs)
     gauss_newton = riccati_solve(Gzz, Gzu, Guu, A, B, GN, R, N, n_rhs)
-    return [Z, U, Lam, P, c, C, R], [Hzz, Hzu, Huu, A, B, Ezz], [*exact, *gauss_newton]
+    return [Z, U, Lam, P, c, C, Cz, R], [Hzz, Hzu, Huu, A, B, Ezz], [*exact, *gauss_newton]
 
 
 def _rollout(ocp: OCP) -> tuple[list, list]:
@@ -175,13 +196,14 @@ class Functions(InputBounds):
         super().__init__(ocp.lbu, ocp.ubu)
         N, nx, nu = ocp.N, ocp.nx, ocp.nu
         self.bounded = bounded
+        self.states = StateBounds(ocp)
         s = _symbols(ocp, len(bounded))
         Z, J, c_eff, Phi = _forward(ocp, bounded, self, s)
-        F_model, Lam = _adjoint(ocp, Z, s, c_eff)
+        F_model, Lam = _adjoint(ocp, Z, s, c_eff, self.states)
         U, Zm = s.U, ca.horzcat(*Z)
         F = F_model - s.gamma * ca.horzcat(*[ca.gradient(_barrier(U[:, k], self.lbu, self.ubu), U[:, k])
                                              for k in range(N)])
-        ins = [U, s.x0, s.P, s.c, s.gamma, s.delta, s.nu, s.rho]
+        ins = [U, s.x0, s.P, s.c, s.gamma, s.delta, s.nu, s.rho, s.mu, s.rho_x, s.relax]
         self._residual = Compiled("pmp_residual", ins, [F, Phi, Zm, Lam, J])
         self._gradient = Compiled("pmp_gradient", ins, [ca.gradient(ca.dot(s.c, J), U)])
         self._objectives = Compiled("pmp_J", ins, [J])
@@ -189,7 +211,7 @@ class Functions(InputBounds):
             self._bounded_gradients = Compiled("pmp_bounded_gradients", ins,
                                                [ca.jacobian(J[list(bounded)], ca.vec(U))])
         ins_b, blocks, steps = _blocks(ocp, 1 + len(bounded))
-        self._blocks = Compiled("pmp_blocks", ins_b[:6], blocks)
+        self._blocks = Compiled("pmp_blocks", ins_b[:7], blocks)
         self._steps = Compiled("pmp_riccati", ins_b, steps, jit=jit)
         self._rollout = Compiled("pmp_rollout", *_rollout(ocp), jit=jit)
         self._dense = None  # the dense Jacobian of H_ω, built on first use (newton)
@@ -202,18 +224,36 @@ class Functions(InputBounds):
         return F, float(Phi[0, 0]), Z, Lam, J
 
     def merit(self, U: np.ndarray, th: Theta, gamma: float) -> tuple:
-        """residual(U), or Φ = NaN (and nothing else) where U is not strictly inside the bounds."""
+        """residual(U), or Φ = NaN (and nothing else) where U, or its rollout, is not strictly inside the bounds.
+
+        The states are a nonlinear function of U: no fraction-to-boundary rule keeps them inside, so the
+        line search backtracks from a trial whose rollout leaves the interior (unless the barrier is relaxed).
+        """
         if not self.strictly_inside(U):
             return None, float("nan"), None, None, None
-        return self.residual(U, th, gamma)
+        out = self.residual(U, th, gamma)
+        if th.relax == 0 and not self.states.inside(out[2]):
+            return None, float("nan"), None, None, None
+        return out
 
-    def blocks(self, U: np.ndarray, th: Theta, Z: np.ndarray, Lam: np.ndarray, J: np.ndarray) -> StageBlocks:
-        """The stage blocks of Φ's Hessian less the barrier's curvature, at U with its Z, Λ and J.
+    def inside(self, U: np.ndarray, Z: np.ndarray) -> bool:
+        """U strictly inside the input bounds and its rollout Z strictly inside the (unshifted) state bounds."""
+        return self.strictly_inside(U) and self.states.inside(Z)
 
-        The Hamiltonian is weighted by the AL's effective weights c_j + max(0, ν_j + ρ(J_j − δ_j)).
+    def state_curvature(self, th: Theta, Z: np.ndarray, gamma: float) -> np.ndarray:
+        """(nx, N+1): the state bounds' terms' curvature on H_zz,k's (E_zz's) diagonal (solvers.pmp.states)."""
+        return self.states.curvature(Z, gamma, th.relax, th.rho_x)
+
+    def blocks(self, U: np.ndarray, th: Theta, Z: np.ndarray, Lam: np.ndarray, J: np.ndarray,
+               gamma: float = 0.0) -> StageBlocks:
+        """The stage blocks of Φ's Hessian less the input barrier's curvature, at U with its Z, Λ and J.
+
+        The Hamiltonian is weighted by the AL's effective weights c_j + max(0, ν_j + ρ(J_j − δ_j)); the
+        state bounds' curvature at barrier weight ``gamma`` is on H_zz's and E_zz's diagonals.
         """
         N, nx, nu = self._sizes
-        Hzz, Hzu, Huu, A, B, Ezz = self._blocks(Z, U, Lam, th.P, self._effective(th, J)[0], np.zeros((nu, N)))
+        Hzz, Hzu, Huu, A, B, Ezz = self._blocks(Z, U, Lam, th.P, self._effective(th, J)[0], np.zeros((nu, N)),
+                                                self.state_curvature(th, Z, gamma))
 
         def split(M: np.ndarray, cols: int) -> np.ndarray:  # (rows, cols·N) side by side -> (N, rows, cols)
             return np.ascontiguousarray(M.reshape(M.shape[0], N, cols).transpose(1, 0, 2))
@@ -238,7 +278,8 @@ class Functions(InputBounds):
         if G is not None:
             R[:, :, 1:][:, :, active] = G.reshape(-1, N, nu).transpose(2, 1, 0)
         curvature = self.barrier_derivatives(U, gamma)[1]
-        out = self._steps.flat(Z, U, Lam, th.P, c_eff, curvature, R.reshape(nu, N * m))
+        out = self._steps.flat(Z, U, Lam, th.P, c_eff, curvature, self.state_curvature(th, Z, gamma),
+                               R.reshape(nu, N * m))
         exact = bool(out[1][0] > -PIVOT_FLOOR)
         D, _, K, DZ = out[:4] if exact else out[4:]
         D = D.reshape(N, m, nu).transpose(2, 0, 1)  # column-major (nu, N·m) -> (nu, N, m)
@@ -265,9 +306,9 @@ class Functions(InputBounds):
         return self._rollout(th.x0, U, Z, kt, K.transpose(1, 0, 2).reshape(K.shape[1], -1), alpha)[0]
 
     def model_curvature(self, U: np.ndarray, th: Theta, gamma: float) -> np.ndarray:
-        """diag ∇²Φ less the barrier's curvature, (nu, N): the model part of the Jacobian's diagonal."""
+        """diag ∇²Φ less the input barrier's curvature, (nu, N): the model part of the Jacobian's diagonal."""
         _, _, Z, Lam, J = self.residual(U, th, gamma)
-        D = hessian_diagonal(self.blocks(U, th, Z, Lam, J))
+        D = hessian_diagonal(self.blocks(U, th, Z, Lam, J, gamma))
         G = self._active_gradients(U, th, J)
         if G is not None:
             D = D + th.rho * np.sum(G**2, axis=0).reshape(D.shape, order="F")

@@ -12,6 +12,13 @@ start the barrier weight decreases geometrically, ``gamma_init``, ``gamma_init``
 … down to γ; a warm start solves at γ directly. Converged: |H_ω| ≤ ``tol``·max(1, ‖∇f‖∞)
 (scaled with the level) plus the barrier term's rounding error, or a Newton step below
 STEP_TOL relative, or a predicted decrease of Φ below 1e3·eps·|Φ|.
+
+State bounds (solvers.pmp.states): a trial whose rollout leaves their interior is rejected by the
+line search (Functions.merit), which backtracks. A start whose rollout is not strictly inside is
+solved with the state barrier relaxed (δ = RELAX); the first accepted iterate at which the relaxation
+is inactive drops it (the relaxed and exact Φ coincide there), and a solve only converges exact: at
+a relaxed solution δ is dropped if it is strictly inside, else divided by 10, and below MIN_RELAX the
+solve fails ("states outside their bounds").
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ import numpy as np
 
 from solvers.pmp.bounds import EPS
 from solvers.pmp.functions import Functions, Theta
+from solvers.pmp.states import RELAX
 
 if TYPE_CHECKING:
     from solvers.pmp import PMPOptions
@@ -31,6 +39,7 @@ if TYPE_CHECKING:
 ARMIJO = 1e-4
 STEP_TOL = 1e-12  # Newton stops when its step is this small relative to max(1, ‖U‖∞)
 MIN_STEP = 1e-14  # the line search gives up below this step
+MIN_RELAX = 1e-12  # a start outside the state bounds fails when it needs a relaxation below this
 
 
 def newton_homotopy(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", cold: bool) -> tuple:
@@ -55,7 +64,11 @@ def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: 
 
     ``max_iter``: the iteration limit instead of the option's (C/GMRES's corrections, solvers.pmp.solver).
     """
+    theta.relax = 0.0
     F, Phi, Z, Lam, J = fun.residual(U, theta, gamma)
+    if not fun.states.inside(Z):  # a start outside the state bounds: relaxed until an iterate is inside
+        theta.relax = RELAX
+        F, Phi, Z, Lam, J = fun.residual(U, theta, gamma)
     scale = max(1.0, float(np.max(np.abs(fun.gradient(U, theta)))))
     tol = o.tol * scale * gamma / o.gamma
     max_iter = o.max_iter if max_iter is None else max_iter
@@ -63,7 +76,12 @@ def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: 
         if not (np.all(np.isfinite(F)) and np.isfinite(Phi) and np.all(np.isfinite(Z)) and np.all(np.isfinite(Lam))):
             return U, "non-finite evaluation", it, False
         if np.all(np.abs(F) <= tol + fun.rounding(U, gamma)):
-            return U, "converged", it, True
+            if theta.relax == 0:
+                return U, "converged", it, True
+            if not _tighten(fun, Z, theta):
+                return U, _OUTSIDE, it, False
+            F, Phi, Z, Lam, J = fun.residual(U, theta, gamma)
+            continue
         if it == max_iter:
             break
         if time.perf_counter() > theta.deadline:
@@ -77,15 +95,32 @@ def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: 
         # negligible or the decrease it predicts is below the precision of Φ.
         if (np.max(np.abs(d)) <= STEP_TOL * max(1.0, float(np.max(np.abs(U))))
                 or -slope <= 1e3 * EPS * max(1.0, abs(Phi))):
-            return U, "converged", it, True
+            if theta.relax == 0:
+                return U, "converged", it, True
+            if not _tighten(fun, Z, theta):
+                return U, _OUTSIDE, it, False
+            F, Phi, Z, Lam, J = fun.residual(U, theta, gamma)
+            continue
         step, trial, evaluated = _backtrack(fun, U, d, feedback, theta, gamma, Phi, slope)
         if step < MIN_STEP or Phi - evaluated[1] <= 10 * EPS * max(1.0, abs(Phi)):
             # Φ cannot decrease any further in floating point: accept if stationary enough.
-            ok = bool(np.all(np.abs(F) <= 1e3 * (tol + fun.rounding(U, gamma))))
+            ok = bool(np.all(np.abs(F) <= 1e3 * (tol + fun.rounding(U, gamma)))) and theta.relax == 0
             return U, "converged" if ok else "line search failed", it, ok
         U = trial
         F, Phi, Z, Lam, J = evaluated
+        if theta.relax > 0 and fun.states.inside(Z, theta.relax):  # the relaxation inactive: exact from here on
+            theta.relax = 0.0
+            F, Phi, Z, Lam, J = fun.residual(U, theta, gamma)
     return U, "maximum iterations", max_iter, False
+
+
+_OUTSIDE = f"states outside their bounds (relaxed barrier down to {MIN_RELAX:g})"
+
+
+def _tighten(fun: Functions, Z: np.ndarray, theta: Theta) -> bool:
+    """At a solution of the relaxed barrier: exact if its rollout is strictly inside, else δ/10 (False below MIN_RELAX)."""
+    theta.relax = 0.0 if fun.states.inside(Z) else 0.1 * theta.relax
+    return theta.relax == 0 or theta.relax >= MIN_RELAX
 
 
 def _backtrack(fun: Functions, U: np.ndarray, d: np.ndarray, feedback: tuple, theta: Theta, gamma: float,

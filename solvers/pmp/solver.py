@@ -28,15 +28,22 @@ if TYPE_CHECKING:
 # paper-lo's stage 1 passed 1e-2 at step ~16 and reached 1e2 by step 30, where x was 1.99 against 0.57 for
 # the converged backends (before drift was detected).
 CONTINUATION_STATIONARITY = 1e-2
+MIN_STATE_STEP = 1e-3  # C/GMRES: an update shortened below this fraction (states outside) is left to Newton
 
 
 def _unsupported(ocp: OCP) -> str | None:
-    """Why the PMP backends cannot solve this problem at all, or None."""
+    """Why the PMP backends cannot solve this problem at all, or None.
+
+    State bounds are log-barriers (inequalities) and an augmented Lagrangian (equalities, lb = ub:
+    the terminal set (27)), solvers.pmp.states; a terminal inequality g(z_N) ≤ 0 is not implemented.
+    """
     lbx, ubx = ocp.state_bounds()
-    if np.any(np.isfinite(lbx)) or np.any(np.isfinite(ubx)):
-        return "unsupported: state bounds"
+    if ocp.terminal_inequality is not None:
+        return "unsupported: terminal inequality"
     if np.any(ocp.lbu >= ocp.ubu):
         return "infeasible input bounds"
+    if np.any(lbx > ubx):
+        return "infeasible state bounds"
     return None
 
 
@@ -109,7 +116,8 @@ class PMPSolver:
         kept = memory.pop(bounded, None)
         updating = continuing and kept is not None and guess.lam_dyn is not None
         if updating:
-            out = self._update(ocp, U, theta, *kept)
+            theta.mu, theta.rho_x = kept[3], kept[4]
+            out = self._update(ocp, fun, U, theta, *kept[:3])
         else:
             # Newton's own tolerance scale, kept for the continuation's drift rule. A warm restart (after a
             # drift) keeps the scale the continuation began with: at a guess next to the solution the gradient
@@ -124,7 +132,7 @@ class PMPSolver:
             out = self._converge(fun, U, theta, guess, continuing)
             out.scale = scale
         finite = _finite(out)
-        if out.ok and not (finite and fun.strictly_inside(out.U)):
+        if out.ok and not (finite and fun.inside(out.U, out.Z)):
             out.ok, out.status = False, "non-finite or infeasible iterate"
         if updating:
             drift = float(np.max(np.abs(out.F))) if out.ok else float("inf")
@@ -134,20 +142,44 @@ class PMPSolver:
                 # from the update where it is usable, else from the guess.
                 out = self._correct(fun, out, out.U if out.ok else U, theta, drift)
                 finite = _finite(out)
+        if updating and fun.states.equalities:
+            # The state equalities' multipliers: one first-order update per step, μ ← μ + ρ_x g (no outer loop)
+            theta.mu = theta.mu + theta.rho_x * fun.states.residual(out.Z).T
         if out.ok and continuing:
-            memory[bounded] = (out.F, out.D, out.scale)
+            # The continuation keeps the initial penalty, not the one the AL loop grew to (1e8 … 1e10 from a cold
+            # start): at the AL's solution g = 0 and the solution is the same for every ρ_x, and the stiffer
+            # penalty's curvature is not followed by one GMRES(k) update per step.
+            memory[bounded] = (out.F, out.D, out.scale, theta.mu, min(theta.rho_x, self.options.al_rho_states))
         out.stats.update({"stationarity": float(np.max(np.abs(out.F))) if finite else float("nan"),
                           "gamma": self.options.gamma})
         return self._result(out, fun, theta, scal, time.perf_counter() - start)
 
-    def _update(self, ocp: OCP, U: np.ndarray, theta: Theta, F_prev: np.ndarray, D: np.ndarray,
+    def _update(self, ocp: OCP, fun: Functions, U: np.ndarray, theta: Theta, F_prev: np.ndarray, D: np.ndarray,
                 scale: float) -> _Outcome:
-        """One C/GMRES continuation update from the shifted guess: one compiled call (solvers.pmp.cgmres)."""
+        """One C/GMRES continuation update from the shifted guess: one compiled call (solvers.pmp.cgmres).
+
+        With state bounds, an update whose rollout leaves their interior is shortened, U_s + α ΔU with
+        α = 1/2, 1/4, … (the states are nonlinear in U: no fraction-to-boundary rule applies); where the
+        guess U_s is itself outside, no α helps and the update is not ok (Newton corrects it).
+        """
         o = self.options
         step = continuation(ocp, o.krylov_dim, o.jit)
-        r = step(U, theta.x0, theta.P, theta.c, F_prev, D, o.gamma, o.zeta_dt, o.fd_step)
-        return _Outcome(r.U, r.F, r.Phi, r.Z, r.Lam, r.J, "continuation step", 1, True, D,
-                        {"gmres_iterations": float(step.krylov_dim), "gmres_residual": r.gmres_residual}, scale)
+        r = step(U, theta.x0, theta.P, theta.c, F_prev, D, o.gamma, o.zeta_dt, o.fd_step, theta.mu, theta.rho_x)
+        stats = {"gmres_iterations": float(step.krylov_dim), "gmres_residual": r.gmres_residual}
+        out = _Outcome(r.U, r.F, r.Phi, r.Z, r.Lam, r.J, "continuation step", 1, True, D, stats, scale)
+        if fun.states.inside(r.Z):
+            return out
+        out.ok = False
+        if fun.states.inside(fun.residual(U, theta, o.gamma)[2]):  # the guess is inside: shorten towards it
+            alpha = 0.5
+            while alpha >= MIN_STATE_STEP:
+                trial = U + alpha * (r.U - U)  # inside the input bounds too: a convex combination
+                F, Phi, Z, Lam, J = fun.residual(trial, theta, o.gamma)
+                if fun.states.inside(Z):
+                    return _Outcome(trial, F, Phi, Z, Lam, J, f"continuation step (shortened to {alpha:g}: states)",
+                                    1, True, D, stats, scale)
+                alpha *= 0.5
+        return out
 
     def _correct(self, fun: Functions, out: _Outcome, U: np.ndarray, theta: Theta, drift: float) -> _Outcome:
         """At most ``corrections`` Newton iterations from U at the current data after an update past the drift bound.
@@ -168,7 +200,7 @@ class PMPSolver:
         fixed = _Outcome(U, F, Phi, Z, Lam, J, drifted, out.iterations + iters, False, out.D, out.stats, out.scale)
         after = float(np.max(np.abs(F))) if _finite(fixed) else float("nan")
         newton_iterations = f"{iters} Newton iteration{'s' if iters != 1 else ''}"
-        if iters > 0 and fun.strictly_inside(U) and after <= bound:
+        if iters > 0 and fun.inside(U, Z) and after <= bound:
             fixed.ok, fixed.D = True, self._curvature(fun, U, theta)
             fixed.status = f"continuation corrected: ‖H_ω‖∞ = {drift:.2e} → {after:.2e} by {newton_iterations}"
         else:
@@ -183,7 +215,7 @@ class PMPSolver:
     def _converge(self, fun: Functions, U: np.ndarray, theta: Theta, guess: Guess, continuing: bool) -> _Outcome:
         """Newton to convergence (with the AL loop for objective bounds); C/GMRES's first call too."""
         gamma = self.options.gamma
-        if fun.bounded:
+        if fun.bounded or fun.states.equalities:
             U, status, iters, ok = augmented_lagrangian(fun, U, theta, guess, self.options)
         else:
             U, status, iters, ok = newton_homotopy(fun, U, theta, self.options, cold=guess.lam_dyn is None)
@@ -198,5 +230,5 @@ class PMPSolver:
             solver=self.name, status=out.status, success=out.ok, Z=out.Z.T, U=out.U.T, J=J,
             objective=float(np.dot(scal.weights, J)), iterations=out.iterations, solve_time_s=elapsed,
             lam_dyn=-out.Lam.T, lam_u=fun.bound_multipliers(out.U, self.options.gamma).T,
-            lam_z=np.zeros_like(out.Z.T), nu=theta.nu.copy(), stats=out.stats,
+            lam_z=fun.states.multipliers(out.Z, self.options.gamma, theta.mu), nu=theta.nu.copy(), stats=out.stats,
         )
