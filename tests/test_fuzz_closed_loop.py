@@ -15,7 +15,8 @@ import os
 from collections import Counter
 
 import numpy as np
-from hypothesis import HealthCheck, Phase, given, settings
+import pytest
+from hypothesis import HealthCheck, Phase, given, seed, settings
 from hypothesis import strategies as st
 
 from bench.closed_loop import run_closed_loop, write_run
@@ -24,6 +25,7 @@ from problems.scenario import parse_scenario
 from solvers import configurations
 
 CASES = int(os.environ.get("MOMPC_FUZZ_CASES", "60"))
+PARTS = 4  # test functions of CASES / PARTS cases each (_part): the workers' shares of the fuzz even out
 STEPS = 30
 # Backends that generate and compile code per problem structure (seconds each) would spend the run building.
 LABELS = [c.label for c in configurations() if c.backend.build_s < 5.0 and c.backend.compare_steps is None]
@@ -57,11 +59,7 @@ def scenarios(draw):
             "sim": {"duration": 10.0}}
 
 
-# No shrinking: a failing case is reported as drawn, instead of re-running closed loops for minutes.
-@settings(max_examples=CASES, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck),
-          phases=(Phase.explicit, Phase.reuse, Phase.generate))
-@given(spec=scenarios(), which=st.integers(0, len(LABELS) - 1))
-def test_fuzzed_closed_loops(tmp_path_factory, spec, which):
+def _case(tmp_path_factory, spec: dict, which: int) -> None:
     config = configurations([LABELS[which]])[0]
     problem = build_problem(parse_scenario(spec, name="fuzz"))
     # Each case is a new problem structure: compiling it to C (jit) would cost seconds a case and test the
@@ -80,6 +78,28 @@ def test_fuzzed_closed_loops(tmp_path_factory, spec, which):
     for r in applied:
         COUNTS[(config.label, str(r["status"]).split(":")[0])] += 1
     COUNTS[(config.label, f"run {log.status}")] += 1
+
+
+def _part(k: int):
+    """Part k of the cases: its own seed and xdist group, so that the two workers share the fuzz.
+
+    No shrinking: a failing case is reported as drawn, instead of re-running closed loops for minutes.
+    """
+
+    @pytest.mark.long
+    @pytest.mark.xdist_group(f"fuzz-closed-loop-{k}")
+    @seed(k)
+    @settings(max_examples=CASES // PARTS + (k < CASES % PARTS), deadline=None,
+              suppress_health_check=list(HealthCheck), phases=(Phase.explicit, Phase.reuse, Phase.generate))
+    @given(spec=scenarios(), which=st.integers(0, len(LABELS) - 1))
+    def test(tmp_path_factory, spec, which):
+        _case(tmp_path_factory, spec, which)
+
+    return test
+
+
+for _k in range(PARTS):
+    globals()[f"test_fuzzed_closed_loops_{_k}"] = _part(_k)
 
 
 def teardown_module():

@@ -17,13 +17,15 @@ import os
 import re
 from collections import Counter
 
-from hypothesis import HealthCheck, Phase, given, settings
+import pytest
+from hypothesis import HealthCheck, Phase, given, seed, settings
 from hypothesis import strategies as st
 
 from bench.cli import main
 from tests.report_fixtures import seal, write_results
 
 CASES = int(os.environ.get("MOMPC_FUZZ_RESULTS", "200"))
+PARTS = 4  # test functions of CASES / PARTS cases each (_part): the workers' shares of the fuzz even out
 OUTCOMES: Counter = Counter()  # exit 0, or exit 2 with the file the error names
 NASTY = st.one_of(st.none(), st.booleans(), st.integers(-10**18, 10**18), st.floats(allow_nan=True),
                   st.text(max_size=12), st.just("x/../../../../../../tmp/mompc_escape"), st.just("nan"),
@@ -65,12 +67,7 @@ def _apply(root, file, how, key, value, cut):
         path.write_text("\n".join(lines) + "\n")
 
 
-# No shrinking: a failure is reported as drawn (with its reproduce_failure blob) instead of
-# spending five minutes or more of the suite's time on a smaller example.
-@settings(max_examples=CASES, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck),
-          phases=(Phase.explicit, Phase.reuse, Phase.generate))
-@given(hits=st.lists(damage(), min_size=1, max_size=3), reseal=st.booleans())
-def test_malformed_result_files(tmp_path_factory, capsys, hits, reseal):
+def _case(tmp_path_factory, capsys, hits: list, reseal: bool) -> None:
     base = tmp_path_factory.mktemp("case")
     root = write_results(base / "results")
     for hit in hits:
@@ -92,6 +89,29 @@ def test_malformed_result_files(tmp_path_factory, capsys, hits, reseal):
         OUTCOMES["exit 0"] += 1
     assert set(p for p in base.parent.iterdir()) == before  # nothing beside the case's own folder
     assert not os.path.exists("/tmp/mompc_escape.png") and not os.path.exists("/tmp/mompc_escape")
+
+
+def _part(k: int):
+    """Part k of the cases: its own seed and xdist group, so that the two workers share the fuzz.
+
+    No shrinking: a failure is reported as drawn (with its reproduce_failure blob) instead of
+    spending five minutes or more of the suite's time on a smaller example.
+    """
+
+    @pytest.mark.long
+    @pytest.mark.xdist_group(f"fuzz-results-{k}")
+    @seed(k)
+    @settings(max_examples=CASES // PARTS + (k < CASES % PARTS), deadline=None,
+              suppress_health_check=list(HealthCheck), phases=(Phase.explicit, Phase.reuse, Phase.generate))
+    @given(hits=st.lists(damage(), min_size=1, max_size=3), reseal=st.booleans())
+    def test(tmp_path_factory, capsys, hits, reseal):
+        _case(tmp_path_factory, capsys, hits, reseal)
+
+    return test
+
+
+for _k in range(PARTS):
+    globals()[f"test_malformed_result_files_{_k}"] = _part(_k)
 
 
 def teardown_module():

@@ -4,6 +4,7 @@ starts with the same-answer verdict, and every configuration it shows is accepte
 from __future__ import annotations
 
 import json
+import re
 import sqlite3
 
 from bench.cli import main
@@ -105,4 +106,7 @@ def test_the_scaling_budget_projects_building_apart_from_solving():
     rows = scaling_study(pb, configs, horizons=(5, 10), steps=3, warmup=1, budget_s=10.0)
     at10 = {r["solver"]: r for r in rows if r["horizon"] == 10}
     assert at10["builds-slowly"]["status"] == "" and at10["builds-slowly"]["steps"] == 2
-    assert at10["solves-slowly"]["status"].startswith("not run: 2.0 s of warm steps")
+    # The two warm steps sleep 2 s between them; IPOPT's own time on top depends on the machine's load.
+    status = at10["solves-slowly"]["status"]
+    warm = re.match(r"not run: ([0-9.]+) s of warm steps", status)
+    assert warm and 2.0 <= float(warm.group(1)) < 4.0 and status.endswith("over the 10 s budget"), status
