@@ -150,6 +150,15 @@ def test_short_closed_loop_follows_ipopt(loops, name, bound):
     assert rep["failed_steps"] == 0 and rep["error_final"] < rep["error_initial"]
 
 
+def test_terminal_set_is_solved_by_the_kkt_step_not_by_outer_iterations(loops):
+    """The equalities ξ̃_N = 0 by Newton on the KKT system in (U, μ) (Functions.kkt_step): a warm step needs a few
+    iterations. With μ fixed per inner solve (μ ← μ + ρ_x g outside), each outer iteration cut ‖g‖ by ~4 only, and
+    steps 1 … 11 took 1113 Newton iterations in all (82 … 189 each; measured 344 with the KKT step)."""
+    pb, logs = loops
+    iterations = [row["iterations"] for row in logs["pmp-newton"].rows[1:12]]
+    assert sum(iterations) <= 600 and max(iterations[3:]) <= 60, iterations
+
+
 def test_terminal_inequality_is_refused():
     pb = problem_for("paper-lo-terminal", terminal="lqr")
     z0, P, cold = pb.start()

@@ -10,7 +10,11 @@ State equalities lb = ub = z̄ (ξ̃_N = 0 in the error coordinates; a log-barri
 ‖g‖∞ ≤ ``al_tol``·max(1, |z̄|) (1e-9: the terminal states within 1e-9 of the set move the objective by
 ~1e-9·|μ| ~ 1e-5, 1e-10 relative, far below the barrier's bias); ρ_x starts at ``al_rho_states`` and
 grows ×10 alike. μ starts from the guess's lam_z (the previous solve's, shifted) where it has one.
-Both sets are updated after each inner solve, which stops when both are within tolerance.
+Both sets are updated after each inner solve, which stops when both are within tolerance. In pmp-newton's warm
+starts without objective bounds the inner solve itself moves μ: each Newton iteration is the KKT step in (U, μ)
+(solvers.pmp.functions.Functions.kkt_step) and it ends only with ‖g‖∞ ≤ ``al_tol``, so one outer iteration
+usually suffices (paper-ws-terminal: median 3 Newton iterations per step, against 13 over ~15 outer iterations
+with μ fixed, each cutting ‖g‖ by ~4.2, just above the ×10 rule's factor 4).
 """
 
 from __future__ import annotations

@@ -46,6 +46,7 @@ class Theta:
         self.mu = np.zeros((len(x0), P.shape[1] - 1))
         self.rho_x = 1.0
         self.relax = 0.0
+        self.kkt = True  # the KKT step on the state equalities (Functions.kkt_step); pmp-cgmres's Newton solves: False
         self.deadline = np.inf  # perf_counter time past which Newton stops with "timeout" (option time_limit)
 
     def args(self, gamma: float) -> list:
@@ -210,7 +211,16 @@ class Functions(InputBounds):
         if bounded:  # the gradients of the bounded objectives: the AL's rank-one Hessian terms
             self._bounded_gradients = Compiled("pmp_bounded_gradients", ins,
                                                [ca.jacobian(J[list(bounded)], ca.vec(U))])
-        ins_b, blocks, steps = _blocks(ocp, 1 + len(bounded))
+        # The state equalities (the terminal set): their Jacobian G_x = ∂g/∂U, whose columns H⁻¹G_xᵀ are the
+        # Riccati's further right-hand sides (the multiplier step of newton_step). Rows in the order of
+        # self.equality_index, (stage k − 1, component j) pairs of states.eq.
+        self.equality_index = np.nonzero(self.states.eq)
+        n_eq = len(self.equality_index[0]) if not bounded else 0
+        self.kkt = n_eq > 0  # the KKT step on the equalities (kkt_step); not beside objective bounds (LO stage 2)
+        if n_eq:
+            g = ca.vertcat(*[Z[r + 1][j] for r, j in zip(*self.equality_index)])
+            self._equality_jacobian = Compiled("pmp_equality_jacobian", ins, [ca.jacobian(g, ca.vec(U))])
+        ins_b, blocks, steps = _blocks(ocp, 1 + len(bounded) + n_eq)
         self._blocks = Compiled("pmp_blocks", ins_b[:7], blocks)
         self._steps = Compiled("pmp_riccati", ins_b, steps, jit=jit)
         self._rollout = Compiled("pmp_rollout", *_rollout(ocp), jit=jit)
@@ -262,21 +272,50 @@ class Functions(InputBounds):
 
     def newton_step(self, U: np.ndarray, th: Theta, gamma: float, F: np.ndarray, Z: np.ndarray, Lam: np.ndarray,
                     J: np.ndarray) -> tuple[np.ndarray, bool, tuple]:
-        """(d (nu, N), exact Hessian used, feedback for ``trial``): the Riccati Newton step (solvers.pmp.riccati).
+        """(d (nu, N), exact Hessian used, feedback for ``trial``): kkt_step less its multiplier step."""
+        return self.kkt_step(U, th, gamma, F, Z, Lam, J)[:3]
+
+    def kkt_step(self, U: np.ndarray, th: Theta, gamma: float, F: np.ndarray, Z: np.ndarray, Lam: np.ndarray,
+                 J: np.ndarray) -> tuple[np.ndarray, bool, tuple, tuple | None]:
+        """(d (nu, N), exact Hessian used, feedback for ``trial``, multiplier step): the Riccati Newton step
+        (solvers.pmp.riccati).
 
         The exact step where the Hessian's pivots are positive definite (to rounding), else the
         Gauss-Newton step. The augmented Lagrangian's rank-m term ρ Σ_j ∇J_j ∇J_jᵀ (active bounds j: it
         couples all stages) by Sherman-Morrison-Woodbury on the same factorisation H: with y = −H⁻¹H_ω and
         the columns of Y = H⁻¹Gᵀ, G the rows ∇J_jᵀ, d = y − Y (I/ρ + G Y)⁻¹ G y.
+
+        State equalities g = z − z̄ (the terminal set): the step of the KKT system of min Φ s.t. g = 0 in
+        (U, μ), [H G_xᵀ; G_x 0] (d, Δμ) = −(H_ω, g), H the Hessian of Φ with the AL term (ρ_x G_xᵀG_x in it)
+        and G_x = ∂g/∂U: with X = H⁻¹G_xᵀ (further right-hand sides of the same recursion, SMW-corrected
+        as y), Δμ = (G_x X)⁻¹ (g + G_x y) and d = y − X Δμ, the Newton step of Φ at the multipliers μ + Δμ
+        whose linearised rollout meets g + G_x d = 0. The multiplier step is returned as (Δμ (nx, N),
+        ΔH_ω = G_xᵀΔμ (nu, N), ΔΦ = Δμᵀg) for the caller to apply (theta.mu += Δμ); None without equalities.
         """
         N, nx, nu = self._sizes
         c_eff, active = self._effective(th, J)
-        m = 1 + len(self.bounded)
+        n_b = len(self.bounded)
+        rows, cols = self.equality_index
+        m = 1 + n_b + (len(rows) if self.kkt else 0)
+        # Not while the state barrier is relaxed: the equalities met exactly kept the relaxed problem's solution
+        # outside the bounds (authors-lo-section5's cold start: ṡ = −0.25 … −0.09 at δ = 1e-2 … 1e-4, μ growing
+        # to 1e4); the AL alone (μ fixed in the solve) lets the iterates inside first, as before.
+        n_eq = len(rows) if self.kkt and th.kkt and th.relax == 0 else 0
         R = np.zeros((nu, N, m))
         R[:, :, 0] = F
         G = self._active_gradients(U, th, J)
         if G is not None:
-            R[:, :, 1:][:, :, active] = G.reshape(-1, N, nu).transpose(2, 1, 0)
+            R[:, :, 1:1 + n_b][:, :, active] = G.reshape(-1, N, nu).transpose(2, 1, 0)
+        if n_eq:
+            Gx = self._equality_jacobian(U, *th.args(0.0))[0]
+            R[:, :, 1 + n_b:] = Gx.reshape(n_eq, N, nu).transpose(2, 1, 0)
+            # The Hessian of the Lagrangian at the multipliers μ (its costates with μ on the equalities, not the
+            # AL's μ + ρ_x g: with ρ_x = 1e6, g = 1e-4 shifts them by 1e2), plus the penalty's ρ_x G_xᵀG_x.
+            rho_x, th.rho_x = th.rho_x, 0.0
+            try:
+                Lam = self._residual(U, *th.args(gamma))[3]
+            finally:
+                th.rho_x = rho_x
         curvature = self.barrier_derivatives(U, gamma)[1]
         out = self._steps.flat(Z, U, Lam, th.P, c_eff, curvature, self.state_curvature(th, Z, gamma),
                                R.reshape(nu, N * m))
@@ -286,15 +325,37 @@ class Functions(InputBounds):
         DZ = DZ.reshape(N, m, nx).transpose(2, 0, 1)  # δz_{k+1} per right-hand side
         d, dz = D[:, :, 0].copy(), DZ[:, :, 0].copy()
         K = K.reshape(N, nx, nu).transpose(0, 2, 1).copy()  # K_k (N, nu, nx)
+        if n_eq:  # X = H⁻¹G_xᵀ and its states' response, in vec U (nu·N, n_eq) and (nx·N, n_eq)
+            X = -D[:, :, 1 + n_b:].reshape(nu * N, n_eq, order="F")
+            XZ = -DZ[:, :, 1 + n_b:].reshape(nx * N, n_eq, order="F")
         if G is not None:
             y = d.ravel(order="F")
-            Y = -D[:, :, 1:][:, :, active].reshape(nu * N, -1, order="F")
-            coef = np.linalg.solve(np.eye(len(G)) / th.rho + G @ Y, G @ y)
+            Y = -D[:, :, 1:1 + n_b][:, :, active].reshape(nu * N, -1, order="F")
+            YZ = -DZ[:, :, 1:1 + n_b][:, :, active]
+            S = np.eye(len(G)) / th.rho + G @ Y
+            coef = np.linalg.solve(S, G @ y)
             d = (y - Y @ coef).reshape(d.shape, order="F")
-            dz = dz + DZ[:, :, 1:][:, :, active] @ coef
+            dz = dz - YZ @ coef
+            if n_eq:
+                coef_x = np.linalg.solve(S, G @ X)
+                X = X - Y @ coef_x
+                XZ = XZ - YZ.reshape(nx * N, -1, order="F") @ coef_x
+        step_mu = None
+        if n_eq:
+            g = Z[cols, rows + 1] - self.states.lb[rows, cols]
+            y = d.ravel(order="F")
+            try:
+                dmu = np.linalg.solve(Gx @ X, g + Gx @ y)
+            except np.linalg.LinAlgError:  # dependent equalities (G_x rank deficient): the least-squares step
+                dmu = np.linalg.lstsq(Gx @ X, g + Gx @ y, rcond=None)[0]
+            d = (y - X @ dmu).reshape(d.shape, order="F")
+            dz = dz - (XZ @ dmu).reshape(dz.shape, order="F")
+            Dmu = np.zeros((nx, N))
+            Dmu[cols, rows] = dmu
+            step_mu = (Dmu, (Gx.T @ dmu).reshape(F.shape, order="F"), float(dmu @ g))
         # the state response δz_k of the linearised dynamics to d, δz_0 = 0
         dz = np.concatenate([np.zeros((nx, 1)), dz[:, :-1]], axis=1)
-        return d, exact, (K, d - np.einsum("kij,jk->ik", K, dz), Z)
+        return d, exact, (K, d - np.einsum("kij,jk->ik", K, dz), Z), step_mu
 
     def trial(self, U: np.ndarray, th: Theta, feedback: tuple, alpha: float) -> np.ndarray:
         """U(α) = (ū_k + α k̃_k + K_k (z_k(α) − z̄_k))_k along h from x̂, ``feedback`` = (K, k̃, Z̄) of newton_step.

@@ -19,6 +19,10 @@ solved with the state barrier relaxed (δ = RELAX); the first accepted iterate a
 is inactive drops it (the relaxed and exact Φ coincide there), and a solve only converges exact: at
 a relaxed solution δ is dropped if it is strictly inside, else divided by 10, and below MIN_RELAX the
 solve fails ("states outside their bounds").
+
+State equalities with theta.kkt (pmp-newton's warm starts, no objective bounds, barrier exact): the step is the
+KKT step in (U, μ) (Functions.kkt_step); μ takes the primal step's share of Δμ, converged needs ‖g‖∞ ≤ ``al_tol``
+too, and a step whose change of Φ is below Φ's precision is still taken in full where it reduces ‖g‖∞.
 """
 
 from __future__ import annotations
@@ -75,7 +79,10 @@ def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: 
     for it in range(max_iter + 1):
         if not (np.all(np.isfinite(F)) and np.isfinite(Phi) and np.all(np.isfinite(Z)) and np.all(np.isfinite(Lam))):
             return U, "non-finite evaluation", it, False
-        if np.all(np.abs(F) <= tol + fun.rounding(U, gamma)):
+        # with state equalities, exact (not relaxed): the KKT step's, stationary and feasible
+        kkt = fun.kkt and theta.kkt and theta.relax == 0
+        feasible = not kkt or fun.states.violation(Z) <= o.al_tol
+        if np.all(np.abs(F) <= tol + fun.rounding(U, gamma)) and feasible:
             if theta.relax == 0:
                 return U, "converged", it, True
             if not _tighten(fun, Z, theta):
@@ -86,15 +93,29 @@ def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: 
             break
         if time.perf_counter() > theta.deadline:
             return U, "timeout", it, False
-        d, _, feedback = fun.newton_step(U, theta, gamma, F, Z, Lam, J)
+        d, _, feedback, step_mu = fun.kkt_step(U, theta, gamma, F, Z, Lam, J)
         if not np.all(np.isfinite(d)):
             return U, "non-finite evaluation", it, False
+        mu = theta.mu
+        if step_mu is not None:  # state equalities: the KKT step's multipliers, Φ and H_ω at them (linear in μ)
+            theta.mu = mu + step_mu[0]
+            F, Phi = F + step_mu[1], Phi + step_mu[2]
         slope = float(np.sum(F * d))
         # Near an active bound H_ω cannot be computed better than ~λ²·eps·|u|/γ (the gap
         # u − lb ≈ γ/λ loses digits): the iteration also ends when the Newton step is
         # negligible or the decrease it predicts is below the precision of Φ.
-        if (np.max(np.abs(d)) <= STEP_TOL * max(1.0, float(np.max(np.abs(U))))
-                or -slope <= 1e3 * EPS * max(1.0, abs(Phi))):
+        negligible = np.max(np.abs(d)) <= STEP_TOL * max(1.0, float(np.max(np.abs(U))))
+        if negligible or -slope <= 1e3 * EPS * max(1.0, abs(Phi)):
+            violation = fun.states.violation(Z)
+            if kkt and not negligible and violation > o.al_tol:
+                # The state equalities still off, by a step whose change of Φ is below Φ's precision: the KKT
+                # step is a Newton step on g = 0 there, taken in full (to the bounds) where it reduces ‖g‖∞.
+                trial = fun.trial(U, theta, feedback, fun.max_step(U, d))
+                evaluated = fun.merit(trial, theta, gamma)
+                if np.isfinite(evaluated[1]) and fun.states.violation(evaluated[2]) < violation:
+                    U = trial
+                    F, Phi, Z, Lam, J = evaluated
+                    continue
             if theta.relax == 0:
                 return U, "converged", it, True
             if not _tighten(fun, Z, theta):
@@ -108,6 +129,11 @@ def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: 
             return U, "converged" if ok else "line search failed", it, ok
         U = trial
         F, Phi, Z, Lam, J = evaluated
+        if step_mu is not None and step < 1:
+            # The multipliers take the primal step's share of theirs (as IPOPT's equality multipliers do): a full
+            # Δμ with a short primal step cycled on authors-lo-section5's relaxed cold start (‖H_ω‖∞ 0.1 ↔ 0.3).
+            theta.mu = mu + step * step_mu[0]
+            F, Phi, Z, Lam, J = fun.residual(U, theta, gamma)
         if theta.relax > 0 and fun.states.inside(Z, theta.relax):  # the relaxation inactive: exact from here on
             theta.relax = 0.0
             F, Phi, Z, Lam, J = fun.residual(U, theta, gamma)
