@@ -19,15 +19,17 @@ class InputBounds:
     def __init__(self, lbu: np.ndarray, ubu: np.ndarray) -> None:
         self.lbu, self.ubu = np.asarray(lbu, float), np.asarray(ubu, float)
         self.has_lb, self.has_ub = np.isfinite(self.lbu), np.isfinite(self.ubu)
+        # Columns (nu, 1) against U (nu, N), built once: these run on every closed-loop step.
+        self._lb = np.where(self.has_lb, self.lbu, -np.inf)[:, None]
+        self._ub = np.where(self.has_ub, self.ubu, np.inf)[:, None]
+        width = np.where(self.has_lb & self.has_ub, self.ubu - self.lbu, 1.0)[:, None]
+        self._pushed = (self._lb + PUSH * width, self._ub - PUSH * width)
 
     def gaps(self, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        lb = np.where(self.has_lb, self.lbu, -np.inf)[:, None]
-        ub = np.where(self.has_ub, self.ubu, np.inf)[:, None]
-        return U - lb, ub - U
+        return U - self._lb, self._ub - U
 
     def strictly_inside(self, U: np.ndarray) -> bool:
-        lo, hi = self.gaps(U)
-        return bool(np.all(lo > 0) and np.all(hi > 0))
+        return bool((U > self._lb).all() and (U < self._ub).all())
 
     def max_step(self, U: np.ndarray, d: np.ndarray, fraction: float = FRACTION_TO_BOUNDARY) -> float:
         """The largest step ≤ 1 along d that closes at most ``fraction`` of every gap to a bound."""
@@ -37,14 +39,11 @@ class InputBounds:
         return float(min(1.0, fraction * np.min(limits, initial=np.inf)))
 
     def push_inside(self, U: np.ndarray) -> np.ndarray:
-        """The guess with entries on or beyond a bound moved strictly inside."""
-        width = np.where(self.has_lb & self.has_ub, self.ubu - self.lbu, 1.0)[:, None]
-        lo = np.where(self.has_lb, self.lbu, -np.inf)[:, None]
-        hi = np.where(self.has_ub, self.ubu, np.inf)[:, None]
-        U = U.copy()
-        low, high = U <= lo, U >= hi
-        U = np.where(low, lo + PUSH * width, U)
-        return np.where(high, hi - PUSH * width, U)
+        """The guess (a new array) with entries on or beyond a bound moved strictly inside."""
+        if self.strictly_inside(U):
+            return np.array(U, dtype=float)
+        U = np.where(U <= self._lb, self._pushed[0], U)
+        return np.where(U >= self._ub, self._pushed[1], U)
 
     def barrier_derivatives(self, U: np.ndarray, gamma: float) -> tuple[np.ndarray, np.ndarray]:
         """−γ ∇(b1 + b2) and its (diagonal) Jacobian γ (1/(u − lb)² + 1/(ub − u)²), infinite bounds adding 0."""

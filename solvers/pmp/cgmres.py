@@ -18,7 +18,6 @@ from problems.ocp import OCP
 from solvers.compiled import Compiled, per_ocp
 from solvers.pmp.bounds import FRACTION_TO_BOUNDARY
 from solvers.pmp import cgmres_step
-from solvers.pmp.cgmres_step import OUTPUTS
 
 
 @dataclass(frozen=True)
@@ -45,8 +44,8 @@ class Continuation:
         self._call = Compiled("pmp_cgmres_step", ins, fun.call(ins), jit=jit)
         self.compiled = self._call.compiled  # False: no C compiler, CasADi's virtual machine runs it
         self.krylov_dim = krylov_dim
-        self._shapes = {"u_next": (ocp.nu, ocp.N), "F": (ocp.nu, ocp.N), "lam_u": (ocp.nu, ocp.N)}
-        self._mu_shape = (ocp.nx, ocp.N)
+        self._sizes = (ocp.nu, ocp.nx)
+        self._mu0 = np.zeros((ocp.nx, ocp.N))
 
     def __call__(self, U: np.ndarray, x0: np.ndarray, P: np.ndarray, c: np.ndarray, F_prev: np.ndarray,
                  D: np.ndarray, gamma: float, zeta_dt: float, h: float, mu: np.ndarray | None = None,
@@ -57,12 +56,13 @@ class Continuation:
         D: the model curvature of the preconditioner, the same layout; ζΔt, h as in the options;
         μ (nx × N), ρ_x: the state equalities' multipliers and penalty (solvers.pmp.states), μ = 0 by default.
         """
-        mu = np.zeros(self._mu_shape) if mu is None else mu
-        out = dict(zip(OUTPUTS, self._call(U, x0, P, c, F_prev, D, gamma, zeta_dt, h, mu, rho_x)))
-        for key, shape in self._shapes.items():
-            out[key] = out[key].reshape(shape, order="F")
-        return Update(out["u_next"], out["F"], float(out["Phi"][0, 0]), out["Z"], out["Lam"], out["J"].ravel(),
-                      float(out["gmres_residual"][0, 0]), float(out["stationarity"][0, 0]), out["lam_u"])
+        mu = self._mu0 if mu is None else mu
+        # in the order of cgmres_step.OUTPUTS
+        u, F, Phi, Z, Lam, J, res, stat, lam_u = self._call.flat(U, x0, P, c, F_prev, D, gamma, zeta_dt, h, mu, rho_x)
+        nu, nx = self._sizes  # the buffers are the function's own: each kept output is copied out of them
+        return Update(u.reshape(nu, -1, order="F").copy(), F.reshape(nu, -1, order="F").copy(), float(Phi[0]),
+                      Z.reshape(nx, -1, order="F").copy(), Lam.reshape(nx, -1, order="F").copy(), J.copy(),
+                      float(res[0]), float(stat[0]), lam_u.reshape(nu, -1, order="F").copy())
 
 
 def krylov_dimension(option: int, n: int) -> int:
@@ -83,5 +83,6 @@ def krylov_dimension(option: int, n: int) -> int:
 
 def continuation(ocp: OCP, krylov_dim: int, jit: bool) -> Continuation:
     """The compiled update of this OCP for the option ``krylov_dim`` (see krylov_dimension), built once per OCP."""
-    k = krylov_dimension(krylov_dim, ocp.N * ocp.nu)
+    # k is kept per option: it needs ocp.nu, a CasADi query (~20 µs) that every step would pay.
+    k = per_ocp(ocp, ("pmp-cgmres-k", krylov_dim), lambda: krylov_dimension(krylov_dim, ocp.N * ocp.nu))
     return per_ocp(ocp, ("pmp-cgmres-step", k, jit), lambda: Continuation(ocp, k, jit))

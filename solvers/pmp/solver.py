@@ -69,7 +69,7 @@ _SCALE = "scale"  # the memory's key of the drift rule's scale, beside the per-b
 
 
 def _finite(out: _Outcome) -> bool:
-    return bool(np.all(np.isfinite(out.F)) and np.all(np.isfinite(out.Z)) and np.isfinite(out.Phi))
+    return bool(np.isfinite(out.Phi) and np.isfinite(out.F).all() and np.isfinite(out.Z).all())
 
 
 class PMPSolver:
@@ -104,7 +104,7 @@ class PMPSolver:
             return SolveResult.failure(self.name, ocp, guess, reason)
         data = [np.asarray(x0, float), np.asarray(P, float), np.asarray(scal.weights, float),
                 np.asarray([d for _, d in scal.bounds], float), np.asarray(guess.U, float)]
-        if not all(np.all(np.isfinite(a)) for a in data):
+        if not all(np.isfinite(a).all() for a in data):
             return SolveResult.failure(self.name, ocp, guess, "invalid input: non-finite data")
         fun = self._functions(ocp, bounded)
         theta = Theta(data[0], data[1].T, data[2], data[3])
@@ -139,14 +139,16 @@ class PMPSolver:
         finite = _finite(out)
         if out.ok and not (finite and fun.inside(out.U, out.Z)):
             out.ok, out.status = False, "non-finite or infeasible iterate"
+        stationarity = float(np.abs(out.F).max()) if finite else float("nan")
         if updating:
-            drift = float(np.max(np.abs(out.F))) if out.ok else float("inf")
+            drift = stationarity if out.ok else float("inf")
             if drift > CONTINUATION_STATIONARITY * out.scale:
                 # The update has left the solution it tracks (a jump of the state, e.g. measurement noise,
                 # moves the solution further than one linearised step reaches): Newton at this state,
                 # from the update where it is usable, else from the guess.
                 out = self._correct(fun, out, out.U if out.ok else U, theta, drift)
                 finite = _finite(out)
+                stationarity = float(np.abs(out.F).max()) if finite else float("nan")
         if updating and fun.states.equalities:
             # The state equalities' multipliers: one first-order update per step, μ ← μ + ρ_x g (no outer loop)
             theta.mu = theta.mu + theta.rho_x * fun.states.residual(out.Z).T
@@ -155,7 +157,7 @@ class PMPSolver:
             # start): at the AL's solution g = 0 and the solution is the same for every ρ_x, and the stiffer
             # penalty's curvature is not followed by one GMRES(k) update per step.
             memory[bounded] = (out.F, out.D, out.scale, theta.mu, min(theta.rho_x, self.options.al_rho_states))
-        out.stats.update({"stationarity": float(np.max(np.abs(out.F))) if finite else float("nan"),
+        out.stats.update({"stationarity": stationarity,
                           "gamma": self.options.gamma})
         return self._result(out, fun, theta, scal, time.perf_counter() - start)
 
