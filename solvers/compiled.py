@@ -84,6 +84,16 @@ class Compiled:
         compiled = compile_function(fun) if jit else None
         self.compiled = compiled is not None
         self.function = compiled or fun
+        self._bind()
+
+    def copy(self) -> "Compiled":
+        """The same function with buffers of its own (for callers that keep outputs between calls)."""
+        other = object.__new__(Compiled)
+        other.compiled, other.function = self.compiled, self.function
+        other._bind()
+        return other
+
+    def _bind(self) -> None:
         self._buffer, self._eval = self.function.buffer()
         self._args = [np.zeros(self.function.nnz_in(i)) for i in range(self.function.n_in())]
         self._res = [np.zeros(self.function.nnz_out(i)) for i in range(self.function.n_out())]
@@ -93,17 +103,26 @@ class Compiled:
         for i, r in enumerate(self._res):
             self._buffer.set_res(i, memoryview(r))
 
-    def __call__(self, *args: np.ndarray | float) -> list[np.ndarray]:
+    def _load(self, args: Sequence[np.ndarray | float]) -> None:
         for slot, value in zip(self._args, args):
-            slot[:] = np.ravel(value, order="F")
+            if type(value) is np.ndarray and value.ndim == 1:
+                np.copyto(slot, value)  # the common case, a third of the general path's cost
+            else:
+                slot[:] = np.ravel(value, order="F")
+
+    def __call__(self, *args: np.ndarray | float) -> list[np.ndarray]:
+        self._load(args)
         self._eval()
         return [r.reshape(shape, order="F").copy() for r, shape in zip(self._res, self.shapes)]
 
     def flat(self, *args: np.ndarray | float) -> list[np.ndarray]:
         """The outputs as flat column-major vectors (views of the buffers: copy to keep)."""
-        for slot, value in zip(self._args, args):
-            slot[:] = np.ravel(value, order="F")
+        self._load(args)
         self._eval()
+        return self._res
+
+    def flat_buffers(self) -> list[np.ndarray]:
+        """The output buffers that ``flat`` writes and returns (fixed for this object's life)."""
         return self._res
 
 

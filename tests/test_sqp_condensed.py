@@ -107,7 +107,7 @@ def test_condensed_and_sparse_give_the_same_step_on_the_same_active_set(subprobl
         lam_rows[act_z] = mult[len(act_u) : len(act_u) + len(act_z)]
         nu = np.zeros(len(sol.nu))
         nu[np.nonzero(rows)[0]] = mult[len(act_u) + len(act_z) :]
-        d_c, y_c, lam_c = cond.expand(data, c, du, lam_u, lam_rows, nu)
+        d_c, y_c, lam_c = cond.expand(data, du, lam_u, lam_rows, nu)
         scale = max(1.0, np.max(np.abs(d_s)))
         assert np.max(np.abs(d_c - d_s)) <= 1e-9 * scale
         assert np.max(np.abs(y_c - y_s)) <= 1e-9 * max(1.0, np.max(np.abs(y_s)))

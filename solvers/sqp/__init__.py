@@ -29,12 +29,14 @@ keeps its inputs and takes its states from their rollout (stat ``rti_rollouts``)
 divergence from starts far off the path.
 
 The subproblem is solved as it is (sparse) or condensed onto the input steps (qp_form; dense, N·nu
-variables, solvers/sqp/qp/condensed.py), which pays at short horizons.
+variables, solvers/sqp/qp/condensed.py; the condensing and the expansion of its solution are two compiled
+CasADi functions, solvers/sqp/qp/condensing.py), which pays at short horizons.
 
-Modules: model (the CasADi model and its evaluation), convexify (the QP's Hessian blocks; riccati: its
-recursion as one compiled call),
-globalization (line searches, trial points), kkt (the termination residual), loop (one
-solve's iteration), solver (the backend object), qp (the subproblem and its solvers).
+Modules: model (the CasADi model and its evaluation: one compiled call per iterate gives the derivatives,
+the KKT residual's terms and the active bounds), convexify (the QP's Hessian blocks; riccati: its
+recursion as one compiled call), globalization (line searches, trial points: one compiled call each),
+kkt (the termination residual), loop (one solve's iteration), solver (the backend object), qp (the
+subproblem and its solvers). With ``jit`` every compiled function is C (solvers/compiled.py).
 This module holds the backend records.
 """
 
@@ -68,7 +70,8 @@ class SQPOptions(Options):
     cone_switch: float = option(1e-3, lambda k, v: number(k, v, nonneg=True),
                                 "KKT residual below which the linearised bound replaces the cone")
     qp_tol: float = option(0.0, lambda k, v: number(k, v, nonneg=True), "0: tol/10 within [1e-10, 1e-9]")
-    jit: bool = option(False, flag, "compile the derivative functions to C (cached on disk)")
+    jit: bool = option(False, flag, "compile the model's functions, the Riccati recursion and the condensing to C "
+                                    "(cached on disk; CasADi's virtual machine otherwise)")
     qp_max_iter: int = option(200, lambda k, v: integer(k, v, 1, 100_000), "QP iteration limit")
     qp_form: str = option("auto", lambda k, v: choice(k, v, ("auto", "sparse", "condensed")),
                           "the QP as it is (sparse) or in the input steps alone (condensed: dense, N·nu "
@@ -78,7 +81,8 @@ class SQPOptions(Options):
 
 STATS = {
     "qp_s": Stat("s", "time inside the QP solver"),
-    "eval_s": Stat("s", "time evaluating functions and derivatives (line search included)"),
+    "eval_s": Stat("s", "time evaluating functions and derivatives (line search included; the KKT residual's terms "
+                        "and the active-bound test come from the same compiled call)"),
     "convexify_s": Stat("s", "time making the Hessian blocks convex"),
     "overhead_s": Stat("s", "the rest of the solve: Python between the calls"),
     "kkt": Stat("-", "KKT residual at the returned iterate, scaled as IPOPT's"),

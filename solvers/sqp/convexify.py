@@ -131,7 +131,8 @@ def exact_qp_hessian(ev: Evaluation, b: np.ndarray, q: np.ndarray, nu: np.ndarra
     recursion still fails), which leaves the QP's solution unchanged while they stay active.
     Returns (H, H_N, q, P or None, modified, ρ_j per entry of d (0 where none)): with the QP's
     solution d, λ_b + ρ_j (d_j − c_j) are the unmodified QP's bound multipliers.
-    ``riccati``: riccati_convexify without projection, compiled (solvers/sqp/riccati.py).
+    ``riccati``: riccati_convexify without projection, compiled with the active bounds' curvature
+    (solvers/sqp/riccati.py); the NumPy recursion without it.
     """
     N, nv = ev.H.shape[0], ev.H.shape[1]
     recursion = riccati or riccati_convexify
@@ -143,19 +144,24 @@ def exact_qp_hessian(ev: Evaluation, b: np.ndarray, q: np.ndarray, nu: np.ndarra
     candidates.append((ev.H, ev.HN))
     rhos = [0.0]
     if active is not None and np.any(active):
-        diag = max(1.0, float(np.max(np.abs(np.diagonal(ev.H, axis1=1, axis2=2)))),
-                   float(np.max(np.abs(np.diag(ev.HN)))))
-        rhos = [r * diag for r in ACTIVE_RHO]
+        rhos = [r * ev.hdiag for r in ACTIVE_RHO]  # ev.hdiag = max(1, |diagonal entries of H_k, H_N|)
         centre = np.zeros_like(q) if centre is None else centre
     for i, (H0, HN0) in enumerate([] if mirror else candidates):
         for rho in rhos:
+            pen = _penalty(active, rho, q)
+            if riccati is not None:  # the active bounds' curvature and the recursion in one compiled call
+                out = riccati.convexify(H0, HN0, ev.A, ev.B, b, floor, q, pen,
+                                        np.zeros_like(q) if centre is None else centre)
+                if out is not None:
+                    return (*out, i, pen)
+                continue
             H, HN, qa = active_curvature(H0, HN0, q, active, centre, rho) if rho else (H0, HN0, q)
-            out = recursion(H, HN, ev.A, ev.B, b, floor)
+            out = riccati_convexify(H, HN, ev.A, ev.B, b, floor)
             if out is not None:
                 Ht, HtN, dq, Ps = out
                 qt = qa.copy()
                 qt[: N * nv] += dq
-                return Ht, HtN, qt, Ps, i, _penalty(active, rho, q)
+                return Ht, HtN, qt, Ps, i, pen
     H, HN = candidates[-1]
     qm = q
     if rhos[0]:

@@ -27,23 +27,21 @@ GAMMA_THETA, GAMMA_PHI, S_THETA, S_PHI = 1e-5, 1e-5, 1.1, 2.3  # the filter's co
 THETA_MAX = 10.0
 BOUND_EXCESS = 1.0  # see Filter.search
 BACKTRACKS = 40
+EPS = float(np.finfo(float).eps)
 
 
 def trial(data: SolveData, w: np.ndarray, d: np.ndarray, alpha: float, s_b) -> tuple:
     """(f, θ, g, J) at w + αd: objective, violation ‖g‖₁ + Σ s_b max(0, J_j − δ_j), defects, objectives."""
-    model = data.model
     # The point the step would take: inside the (linear) bounds, as Iteration._take_step keeps it, so that
     # a step beyond a bound (the elastic QP's, or a QP's rounding) is judged by the defects it leaves.
-    wt = np.clip(w + alpha * d, model.lbw, model.ubw)
-    J, F = model.values(wt, data.P)
-    Z = wt[model.iz]
-    g = np.vstack([Z[:1] - data.x0, Z[1:] - F])
+    J, g = data.model.trial(w, d, alpha, data.x0, data.P)
     return float(data.c @ J), violation(J, g, data.bounded, data.delta, s_b), g, J
 
 
 def violation(J, g, bounded, delta, s_b) -> float:
-    Jb = J[list(bounded)] if len(bounded) else np.zeros(0)
-    return float(np.abs(g).sum() + (s_b * np.maximum(Jb - delta, 0.0)).sum())
+    if not len(bounded):
+        return float(np.abs(g).sum())  # + 0.0: the same value
+    return float(np.abs(g).sum() + (s_b * np.maximum(J[list(bounded)] - delta, 0.0)).sum())
 
 
 class Filter:
@@ -69,13 +67,13 @@ class Filter:
             self.theta_max, self.theta_min = THETA_MAX * max(1.0, theta), 1e-4 * max(1.0, theta)
         # Comparisons allow for rounding in φ (IPOPT's relative 10 ε_mach), or steps near the
         # solution, whose predicted decrease is below rounding, would never pass.
-        tol_phi = 10 * np.finfo(float).eps * max(1.0, abs(phi))
+        tol_phi = 10 * EPS * max(1.0, abs(phi))
 
         # The objective bounds are held near: a trial may not exceed δ_j by more than max(1, |δ_j|)
         # (or the start's excess). Starting at the J_1-optimum of LO stage 1, where ∇J_1 ≈ 0, the
         # linearised bound says nothing, and the filter alone lets J_1 run far above δ.
-        excess0 = ev.J[list(bounded)] - delta if len(bounded) else np.zeros(0)
-        cap = np.maximum(BOUND_EXCESS * np.maximum(1.0, np.abs(delta)), excess0)
+        if len(bounded):
+            cap = np.maximum(BOUND_EXCESS * np.maximum(1.0, np.abs(delta)), ev.J[list(bounded)] - delta)
 
         def within_bound(J_t: np.ndarray) -> bool:
             return not len(bounded) or bool(np.all(J_t[list(bounded)] - delta <= cap))

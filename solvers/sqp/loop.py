@@ -20,7 +20,7 @@ import numpy as np
 from problems.ocp import Guess
 from solvers.sqp.convexify import curvature_weights, exact_qp_hessian
 from solvers.sqp.globalization import TINY_STEP, Filter, l1_line_search
-from solvers.sqp.kkt import kkt_residual, objective_scaling
+from solvers.sqp.kkt import kkt_residual, multiplier_weights, objective_scaling
 from solvers.sqp.model import Evaluation, SolveData
 from solvers.sqp.qp import QPData, QPSolution
 from solvers.sqp.qp.elastic import solve_elastic
@@ -38,7 +38,6 @@ ELASTIC_SLACK = 1e-9  # linearised infeasibility Σ slacks below which the next 
 # 196 of 200 steps, and the same with acados' RTI). The rollout keeps the step's inputs and makes the plan
 # consistent. A defect of 1 is far above what RTI leaves on the paper's scenarios, so there RTI is unchanged.
 RTI_MAX_DEFECT = 1.0
-ACTIVE_GAP = 1e-7  # a bound within this (relative to max(1, |bound|)) of w counts as active in the convexification
 
 
 def _multipliers(a: np.ndarray | None, shape: tuple) -> np.ndarray:
@@ -116,15 +115,16 @@ class Iteration:
         data = self.data
         t0 = time.perf_counter()
         self.se, self.sg = curvature_weights(self.exact, data.c, self.nu, data.bounded, self.cones)
-        ev = self.ev = data.model.evaluate(self.w, data.x0, data.P, self.lam, self.se, self.sg)
+        ev = self.ev = data.model.evaluate(self.w, data.x0, data.P, self.lam, self.se, self.sg, self.lam_b,
+                                           multiplier_weights(data.c, data.bounded, self.nu))
         self.t_eval += time.perf_counter() - t0
-        if not (np.all(np.isfinite(ev.J)) and np.all(np.isfinite(ev.G)) and np.all(np.isfinite(ev.H))):
+        if not ev.finite:
             self.status = "evaluation_failed: non-finite function or derivative"
             return True
         if self.it == 0:
             # IPOPT's gradient-based objective scaling at the start, so that tol means the same.
             self.scale = objective_scaling(ev, data.c, data.bounded)
-        self.kkt = kkt_residual(data, ev, self.w, self.lam, self.lam_b, self.nu, self.scale)
+        self.kkt = kkt_residual(data, ev, self.nu, self.scale)
         self.trace.append((self.kkt, self.alpha))
         if self.use_cone and self.exact and self.alpha == 1.0 and self.kkt <= self.o.cone_switch:
             self.use_cone = False
@@ -154,11 +154,10 @@ class Iteration:
         ev, model, data, o = self.ev, self.data.model, self.data, self.o
         lb, ub = model.lbw - self.w, model.ubw - self.w
         if self.exact:
-            active, centre = self._active_bounds(lb, ub)
             H, HN, qt, Ps, n_mod, pen = exact_qp_hessian(ev, b, self.q, self.nu, self.cones if self.use_cone else (),
-                                                         o.convexify, o.min_eig, mirror, active, centre,
+                                                         o.convexify, o.min_eig, mirror, ev.active, ev.centre,
                                                          model.riccati)
-            self.active_pen = (pen, centre)
+            self.active_pen = (pen, ev.centre)
         else:
             H, HN, qt, Ps, n_mod = ev.H, ev.HN, self.q, None, 0
             self.active_pen = None
@@ -169,20 +168,6 @@ class Iteration:
         elif data.bounded:
             qp_data.lin_g, qp_data.lin_h = ev.G[list(data.bounded)], data.delta - ev.J[list(data.bounded)]
         return qp_data, Ps, n_mod
-
-    def _active_bounds(self, lb: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(mask, d_j there): the bounds w sits on (within ACTIVE_GAP) whose multiplier does not push it off.
-
-        Equal bounds (a terminal set z_N = z̄) are always active.
-        """
-        model, lam_b = self.data.model, self.lam_b
-        tol = ACTIVE_GAP * np.maximum(1.0, np.abs(np.where(np.isfinite(model.lbw), model.lbw, 0.0)))
-        tol_u = ACTIVE_GAP * np.maximum(1.0, np.abs(np.where(np.isfinite(model.ubw), model.ubw, 0.0)))
-        fixed = model.lbw == model.ubw
-        at_lb = np.isfinite(lb) & (-lb <= tol) & ((lam_b <= 0.0) | fixed)
-        at_ub = np.isfinite(ub) & (ub <= tol_u) & ((lam_b >= 0.0) | fixed) & ~at_lb
-        centre = np.where(at_lb, np.where(np.isfinite(lb), lb, 0.0), np.where(at_ub, np.where(np.isfinite(ub), ub, 0.0), 0.0))
-        return at_lb | at_ub, centre
 
     def _solve_subproblem(self) -> tuple[QPSolution, np.ndarray | None] | None:
         """(QP solution, Riccati P_k or None); None where the cone QP failed and the linearised bound takes over."""
@@ -278,13 +263,13 @@ class Iteration:
         if elastic and self.elastic and np.max(np.abs(sol.d)) <= TINY_STEP * (1.0 + np.max(np.abs(self.w))):
             self.status = f"locally_infeasible: elastic step vanishes at linearised violation {self.elastic_slack:.1e}"
             return None
-        y = self._multipliers_of(sol, Ps)
-        self.mu = max(self.mu, 1.1 * max(np.max(np.abs(y), initial=0.0), np.max(sol.nu, initial=0.0)) + 1e-8)
         t0 = time.perf_counter()
         if self.o.globalization == "filter":
             alpha, sol = self.filter.search(self.data, self.w, sol, self.ev, self.q, self.scale,
                                             None if elastic else self._correction)
         else:
+            y = self._multipliers_of(sol, Ps)
+            self.mu = max(self.mu, 1.1 * max(np.max(np.abs(y), initial=0.0), np.max(sol.nu, initial=0.0)) + 1e-8)
             alpha, self.history = l1_line_search(self.data, self.w, sol.d, self.ev, self.q, self.mu, self.history)
         self.t_eval += time.perf_counter() - t0
         if alpha is None and np.max(np.abs(sol.d)) <= TINY_STEP * (1.0 + np.max(np.abs(self.w))):
@@ -299,7 +284,7 @@ class Iteration:
         model = self.data.model
         y = self._multipliers_of(sol, Ps)
         w = np.clip(self.w + alpha * sol.d, model.lbw, model.ubw)
-        w[model.iz[0]] = self.data.x0  # d_z0 = 0 up to the QP's rounding: keep z_0 = x̂ exact
+        w[: model.nx] = self.data.x0  # d_z0 = 0 up to the QP's rounding: keep z_0 = x̂ exact
         self.w, self.alpha = w, alpha
         if sol.loose_rows is not None:
             # An elastic step is a restoration step: its multipliers are the penalty's (|y| = μ on the relaxed
@@ -320,15 +305,17 @@ class Iteration:
         data = self.data
         model = data.model
         t0 = time.perf_counter()
-        self.ev = model.evaluate(self.w, data.x0, data.P, self.lam, self.se, self.sg, hessian=False)
+        cw = multiplier_weights(data.c, data.bounded, self.nu)
+        self.ev = model.evaluate(self.w, data.x0, data.P, self.lam, self.se, self.sg, self.lam_b, cw, hessian=False)
         if not np.max(np.abs(self.ev.g[1:])) <= RTI_MAX_DEFECT:
             Z = model.rollout(data.x0, self.w[model.iu])
             if np.all(np.isfinite(Z)):
                 self.w[model.iz] = Z
                 self.lam = np.zeros_like(self.lam)  # the old ones belong to the discarded states
                 self.n_rollout += 1
-                self.ev = model.evaluate(self.w, data.x0, data.P, self.lam, self.se, self.sg, hessian=False)
+                self.ev = model.evaluate(self.w, data.x0, data.P, self.lam, self.se, self.sg, self.lam_b, cw,
+                                         hessian=False)
         self.t_eval += time.perf_counter() - t0
-        self.kkt = kkt_residual(data, self.ev, self.w, self.lam, self.lam_b, self.nu, self.scale)
+        self.kkt = kkt_residual(data, self.ev, self.nu, self.scale)
         finite = np.all(np.isfinite(self.w)) and np.all(np.isfinite(self.ev.J))
         self.status, self.success = ("rti", True) if finite else ("evaluation_failed: non-finite iterate", False)

@@ -1,12 +1,13 @@
 """The SQP's CasADi model of one OCP and its evaluation, one compiled call per iteration.
 
-Variables w = (z_0, u_0, …, z_N) as in the IPOPT backend. One call gives, per stage,
-F_k, A_k = ∂F/∂z, B_k = ∂F/∂u, J_i,k, ∇J_i,k and (with the Hessian) the block of
-Σ (c_i + ν_i) ∇²J_i − λᵀ∇²F (exact) or its Gauss-Newton part Σ σ_i 2 J_rᵀ W J_r, and for
-each cone-bounded objective W^{1/2} r and W^{1/2} J_r (the Gauss-Newton model of J_j).
-The model holds dimensions, bounds and compiled functions (the Riccati recursion of the
-convexification among them, solvers/sqp/riccati.py), never the OCP itself: it is cached per OCP
-(solvers.compiled.per_ocp).
+Variables w = (z_0, u_0, …, z_N) as in the IPOPT backend. One call gives the defects g, per stage
+A_k = ∂F/∂z, B_k = ∂F/∂u, and J_i, ∇J_i, (with the Hessian) the blocks of
+Σ (c_i + ν_i) ∇²J_i − λᵀ∇²F (exact) or its Gauss-Newton part Σ σ_i 2 J_rᵀ W J_r, for
+each cone-bounded objective W^{1/2} r and W^{1/2} J_r (the Gauss-Newton model of J_j), and the
+KKT residual's terms and the bounds active at w (solvers/sqp/kkt.py). A second call gives what a
+trial point of the line search needs. The model holds dimensions, bounds, the Jacobians' sparsity
+and compiled functions (the Riccati recursion of the convexification among them,
+solvers/sqp/riccati.py), never the OCP itself: it is cached per OCP (solvers.compiled.per_ocp).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 
 from problems.ocp import OCP
 from solvers.compiled import Compiled
+from solvers.sqp.kkt import residual_outputs
 from solvers.sqp.riccati import riccati_for
 
 
@@ -35,6 +37,12 @@ class Evaluation:
     g: np.ndarray  # (N+1, nx) constraint values z_0 − x̂, z_{k+1} − F_k
     A: np.ndarray
     B: np.ndarray
+    # The KKT residual's parts at (w, λ, λ_b) (kkt.residual_outputs), the bounds held active at w, the steps onto them.
+    kkt: np.ndarray | None = None
+    active: np.ndarray | None = None
+    centre: np.ndarray | None = None
+    finite: bool = True  # J, ∇J and the stage Hessian blocks (where evaluated) all finite
+    hdiag: float = 1.0  # max(1, |diagonal entries of H_k and H_N|), the scale of the active bounds' curvature
     H: np.ndarray | None = None
     HN: np.ndarray | None = None
     cone_r: list | None = None
@@ -43,7 +51,7 @@ class Evaluation:
 
 
 def _stage_functions(ocp: OCP, cones: tuple[int, ...], exact: bool) -> tuple[ca.Function, ca.Function]:
-    """(with Hessian, without): outputs F, A, B, J_i, ∇J_i, [H], [W^{1/2} r_j, W^{1/2} J_r,j] of one stage."""
+    """(with Hessian, without): outputs F, A, B, J_i, ∇J_i, [H], [W^{1/2} r_j, W^{1/2} J_r,j] of one stage, one each."""
     nx, nu, npar, no = ocp.nx, ocp.nu, ocp.np_stage, len(ocp.objectives)
     z, u, p, lam = ca.SX.sym("z", nx), ca.SX.sym("u", nu), ca.SX.sym("p", npar), ca.SX.sym("lam", nx)
     se, sg = ca.SX.sym("se", no), ca.SX.sym("sg", no)
@@ -63,7 +71,7 @@ def _stage_functions(ocp: OCP, cones: tuple[int, ...], exact: bool) -> tuple[ca.
         sw = ca.sqrt(wts[j])
         full += [sw * res[j], _flat(ca.diag(sw) @ jac[j])]
     stage_in = [z, u, p, lam, se, sg, *wts]
-    return ca.Function("stage", stage_in, [ca.vertcat(*full)]), ca.Function("stage1", stage_in, [ca.vertcat(*first)])
+    return ca.Function("stage", stage_in, full), ca.Function("stage1", stage_in, first)
 
 
 def _terminal_functions(ocp: OCP, cones: tuple[int, ...], exact: bool) -> tuple[ca.Function, ca.Function]:
@@ -87,24 +95,67 @@ def _terminal_functions(ocp: OCP, cones: tuple[int, ...], exact: bool) -> tuple[
             ca.Function("terminal1", [z, p, se, sg], [ca.vertcat(*firstN)]))
 
 
-def _horizon(ocp: OCP, name: str, stage: ca.Function, term: ca.Function, jit: bool) -> Compiled:
-    """(Z, U, P, Λ, σ_e, σ_g) → (stage outputs, one column per stage; terminal outputs), stages inlined."""
+def _horizon(ocp: OCP, name: str, stage: ca.Function, term: ca.Function, lbw: np.ndarray, ubw: np.ndarray,
+             jit: bool) -> Compiled:
+    """(w, P, Λ, σ_e, σ_g, x̂, λ_b, c_w, 0) → (g, A, B, J, ∇J (n × n_obj), the other stage outputs with one column
+    per stage, the terminal outputs, kkt.residual_outputs, the finiteness probe).
+
+    Stages inlined; g = (z_0 − x̂, z_{k+1} − F_k). Each stage output's buffer reshaped (N, width) is its stage rows.
+    """
     N, nx, nu, npar, no = ocp.N, ocp.nx, ocp.nu, ocp.np_stage, len(ocp.objectives)
-    Z, U = ca.SX.sym("Z", nx, N + 1), ca.SX.sym("U", nu, N)
-    P, Lam = ca.SX.sym("P", npar, N + 1), ca.SX.sym("Lam", nx, N)
-    se, sg = ca.SX.sym("se", no), ca.SX.sym("sg", no)
-    cols = [stage(Z[:, k], U[:, k], P[:, k], Lam[:, k], se, sg, *[o.stage_weight[k] for o in ocp.objectives])
-            for k in range(N)]
-    return Compiled(name, [Z, U, P, Lam, se, sg], [ca.horzcat(*cols), term(Z[:, N], P[:, N], se, sg)], jit=jit)
+    nv = nx + nu
+    w, x0 = ca.SX.sym("w", N * nv + nx), ca.SX.sym("x0", nx)
+    P, Lam = ca.SX.sym("P", npar, N + 1), ca.SX.sym("Lam", nx, N + 1)
+    se, sg, lam_b, cw = ca.SX.sym("se", no), ca.SX.sym("sg", no), ca.SX.sym("lam_b", N * nv + nx), ca.SX.sym("cw", no)
+    outs = [stage(w[k * nv : k * nv + nx], w[k * nv + nx : (k + 1) * nv], P[:, k], Lam[:, k + 1], se, sg,
+                  *[o.stage_weight[k] for o in ocp.objectives]) for k in range(N)]
+    T = term(w[N * nv :], P[:, N], se, sg)
+    g = ca.vertcat(w[:nx] - x0, *[w[(k + 1) * nv : (k + 1) * nv + nx] - outs[k][0] for k in range(N)])
+    columns = [ca.horzcat(*[o[i] for o in outs]) for i in range(1, stage.n_out())]
+    # The stage outputs are row-major: their column-major reshape is the transpose.
+    G = ca.vertcat(*[ca.reshape(o[4], nv, no) for o in outs], ca.reshape(T[no : no + no * nx], nx, no))
+    kkt = residual_outputs(G, [ca.reshape(o[1], nx, nx) for o in outs], [ca.reshape(o[2], nu, nx) for o in outs],
+                           Lam, lam_b, w, g, cw, lbw, ubw)
+    # Σ x·0 over ∇J and the stage Hessian blocks: 0 where all are finite, NaN otherwise (zero is an input, so
+    # that the product is not simplified away; a sum of the entries themselves could overflow).
+    zero = ca.SX.sym("zero")
+    checked = [ca.vec(G)] + ([columns[4]] if stage.n_out() > 5 else [])
+    probe = sum(ca.sum1(ca.sum2(x * zero)) for x in checked)
+    # J = Σ_k J_k + J_N summed left to right, as numpy sums the rows of an (N, n_obj) array.
+    J = outs[0][3]
+    for o in outs[1:]:
+        J = J + o[3]
+    J = J + T[:no]
+    # The scale of the active bounds' curvature (convexify.exact_qp_hessian): max(1, |diagonal entries of H_k, H_N|).
+    if stage.n_out() > 5:
+        nN = no + no * nx
+        diagonal = [ca.fabs(columns[4][i * nv + i, k]) for k in range(N) for i in range(nv)]
+        diagonal += [ca.fabs(T[nN + i * nx + i]) for i in range(nx)]
+        hdiag = ca.fmax(1.0, ca.mmax(ca.vertcat(*diagonal)))
+    else:
+        hdiag = ca.SX(1.0)
+    return Compiled(name, [w, P, Lam, se, sg, x0, lam_b, cw, zero],
+                    [g, *columns[:2], J, G, *columns[4:], T, *kkt, probe, hdiag], jit=jit)
 
 
-def _values_function(ocp: OCP, jit: bool) -> Compiled:
-    """(Z, U, P) → (J, F (nx × N)): what a trial point of the line search needs."""
+def _trial_function(ocp: OCP, lbw: np.ndarray, ubw: np.ndarray, jit: bool) -> Compiled:
+    """(w, d, α, x̂, P) → (J, g) at the trial point w + αd clipped to the bounds: what the line search needs."""
     N, nx, nu, npar = ocp.N, ocp.nx, ocp.nu, ocp.np_stage
-    Z, U, P = ca.SX.sym("Z", nx, N + 1), ca.SX.sym("U", nu, N), ca.SX.sym("P", npar, N + 1)
+    nv = nx + nu
+    w, d, alpha = ca.SX.sym("w", N * nv + nx), ca.SX.sym("d", N * nv + nx), ca.SX.sym("alpha")
+    x0, P = ca.SX.sym("x0", nx), ca.SX.sym("P", npar, N + 1)
+    t = [w[i] + alpha * d[i] for i in range(w.shape[0])]
+    for i in range(len(t)):  # as np.clip, NaN kept
+        if np.isfinite(lbw[i]):
+            t[i] = ca.if_else(t[i] < float(lbw[i]), float(lbw[i]), t[i])
+        if np.isfinite(ubw[i]):
+            t[i] = ca.if_else(t[i] > float(ubw[i]), float(ubw[i]), t[i])
+    wt = ca.vertcat(*t)
+    Z = ca.horzcat(*[wt[k * nv : k * nv + nx] for k in range(N + 1)])
+    U = ca.horzcat(*[wt[k * nv + nx : (k + 1) * nv] for k in range(N)])
     J = ca.vertcat(*ocp.objective_expressions(Z, U, P))
-    F = ca.horzcat(*[ocp.dynamics(Z[:, k], U[:, k]) for k in range(N)])
-    return Compiled("sqp_values", [Z, U, P], [J, F], jit=jit)
+    g = ca.vertcat(Z[:, 0] - x0, *[Z[:, k + 1] - ocp.dynamics(Z[:, k], U[:, k]) for k in range(N)])
+    return Compiled("sqp_trial", [w, d, alpha, x0, P], [J, g], jit=jit)
 
 
 def _rollout_function(ocp: OCP, jit: bool) -> Compiled:
@@ -115,6 +166,23 @@ def _rollout_function(ocp: OCP, jit: bool) -> Compiled:
     for k in range(N):
         Z.append(ocp.dynamics(Z[-1], U[:, k]))
     return Compiled("sqp_rollout", [x0, U], [ca.horzcat(*Z)], jit=jit)
+
+
+def _rows(sp: ca.Sparsity) -> tuple[int, ...]:
+    """The structurally nonzero entries of a column vector (the row-major entries of a flattened block)."""
+    return tuple(int(i) for i in sp.row())
+
+
+def _jacobian_patterns(ocp: OCP) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """Structural nonzeros of ∂F/∂z and ∂F/∂u (row-major flat indices): exact zeros of every A_k, B_k."""
+    z, u = ca.SX.sym("z", ocp.nx), ca.SX.sym("u", ocp.nu)
+    F = ocp.dynamics(z, u)
+
+    def flat(sp: ca.Sparsity) -> tuple[int, ...]:
+        rows, cols = sp.get_triplet()
+        return tuple(sorted(int(i) * sp.size2() + int(j) for i, j in zip(rows, cols)))
+
+    return flat(ca.jacobian(F, z).sparsity()), flat(ca.jacobian(F, u).sparsity())
 
 
 @dataclass(frozen=True)
@@ -129,18 +197,6 @@ class SolveData:
     delta: np.ndarray
 
 
-class _Columns:
-    """Consecutive column blocks of the stage outputs (N, width), reshaped per stage."""
-
-    def __init__(self, S: np.ndarray) -> None:
-        self.S, self.o = S, 0
-
-    def take(self, width: int, shape: tuple) -> np.ndarray:
-        block = self.S[:, self.o : self.o + width].reshape(self.S.shape[0], *shape)
-        self.o += width
-        return block
-
-
 class Model:
     """CasADi functions of one (OCP, bounded objectives, Hessian kind), each one call per iteration."""
 
@@ -149,17 +205,23 @@ class Model:
         N, nx, nu = ocp.N, ocp.nx, ocp.nu
         self.N, self.nx, self.nu, self.nv = N, nx, nu, nx + nu
         self.n = N * self.nv + nx
+        self.n_eq = (N + 1) * nx
         self.no = len(ocp.objectives)
         self.iz = np.array([np.arange(k * self.nv, k * self.nv + nx) for k in range(N + 1)])
         self.iu = np.array([np.arange(k * self.nv + nx, (k + 1) * self.nv) for k in range(N)])
         self.lbw, self.ubw = self._bounds(ocp)
         stage_full, stage_first = _stage_functions(ocp, cones, exact)
         term_full, term_first = _terminal_functions(ocp, cones, exact)
-        self._full = _horizon(ocp, "sqp_full", stage_full, term_full, jit)
-        self._first = _horizon(ocp, "sqp_first", stage_first, term_first, jit)
-        self._values = _values_function(ocp, jit)
+        self._full = _horizon(ocp, "sqp_full", stage_full, term_full, self.lbw, self.ubw, jit)
+        self._first = _horizon(ocp, "sqp_first", stage_first, term_first, self.lbw, self.ubw, jit)
+        self._trial = _trial_function(ocp, self.lbw, self.ubw, jit)
         self._rollout = _rollout_function(ocp, jit)
-        self.riccati = riccati_for(N, nx, nu, jit) if exact else None
+        self.a_pattern, self.b_pattern = _jacobian_patterns(ocp)
+        # The Gauss-Newton blocks' sparsity is fixed (the exact ones are made dense by the convexification).
+        self.h_pattern = None if exact else _rows(stage_full.sparsity_out(5))
+        self.hn_pattern = None if exact else tuple(i - (self.no + self.no * nx) for i in _rows(term_full.sparsity_out(0))
+                                                   if 0 <= i - (self.no + self.no * nx) < nx * nx)
+        self.riccati = riccati_for(N, nx, nu, jit, self.a_pattern, self.b_pattern) if exact else None
         self.nr = [(ocp.objectives[j].stage_weight.shape[1], len(ocp.objectives[j].terminal_weight)) for j in cones]
 
     def _bounds(self, ocp: OCP) -> tuple[np.ndarray, np.ndarray]:
@@ -174,44 +236,41 @@ class Model:
     def split(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return w[self.iz], w[self.iu]
 
-    def values(self, w: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(J, F) with F (N, nx)."""
-        Z, U = self.split(w)
-        J, F = self._values(Z.T, U.T, P.T)
-        return J.ravel(), np.ascontiguousarray(F.T)
+    def trial(self, w: np.ndarray, d: np.ndarray, alpha: float, x0: np.ndarray,
+              P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(J, g (N+1, nx)) at w + αd clipped to the bounds (as Iteration._take_step keeps its iterates)."""
+        J, g = self._trial.flat(w, d, alpha, x0, P.ravel())
+        return J.copy(), g.reshape(self.N + 1, self.nx).copy()
 
     def rollout(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
         """States (N+1, nx) that the inputs U (N, nu) give from x̂."""
         return np.ascontiguousarray(self._rollout(x0, U.T)[0].T)
 
     def evaluate(self, w: np.ndarray, x0: np.ndarray, P: np.ndarray, lam: np.ndarray, se: np.ndarray,
-                 sg: np.ndarray, hessian: bool = True) -> Evaluation:
+                 sg: np.ndarray, lam_b: np.ndarray, cw: np.ndarray, hessian: bool = True) -> Evaluation:
+        """Values, derivatives, [Hessian blocks] at w, and the KKT residual's parts at (w, λ, λ_b), cw = c + Σ ν_j e_j."""
         N, nx, nu, nv, no = self.N, self.nx, self.nu, self.nv, self.no
-        Z, U = self.split(w)
-        S, T = (self._full if hessian else self._first)(Z.T, U.T, P.T, lam[1:].T, se, sg)
-        # Rows per stage in C order: numpy's sums (J = Σ_k J_k) round by memory layout.
-        cols, T = _Columns(np.ascontiguousarray(S.T)), T.ravel()
-        F, A, B = cols.take(nx, (nx,)), cols.take(nx * nx, (nx, nx)), cols.take(nx * nu, (nx, nu))
-        Jk, Gk = cols.take(no, (no,)), cols.take(no * nv, (no, nv))
-        J = Jk.sum(axis=0) + T[:no]
-        G = np.concatenate([Gk.transpose(1, 0, 2).reshape(no, N * nv), T[no : no + no * nx].reshape(no, nx)], axis=1)
-        g = np.vstack([Z[:1] - x0, Z[1:] - F])
-        ev = Evaluation(J, G, g, A, B)
+        out = (self._full if hessian else self._first).flat(w, P.ravel(), lam.ravel(), se, sg, x0, lam_b, cw, 0.0)
+        # The buffers are the function's own: what the Evaluation keeps is copied.
+        g, A, B, J, G, T = out[0], out[1], out[2], out[3].copy(), out[4].reshape(no, -1).copy(), out[-6]
+        ev = Evaluation(J, G, g.reshape(N + 1, nx).copy(), A.reshape(N, nx, nx).copy(), B.reshape(N, nx, nu).copy(),
+                        kkt=out[-5].copy(), active=out[-4] > 0.5, centre=out[-3].copy(),
+                        finite=bool(np.all(np.isfinite(J))) and out[-2][0] == 0.0, hdiag=float(out[-1][0]))
         if hessian:
-            self._hessian_blocks(ev, cols, T[no + no * nx :])
+            self._hessian_blocks(ev, out[5:-6], T[no + no * nx :])
         return ev
 
-    def _hessian_blocks(self, ev: Evaluation, cols: _Columns, T: np.ndarray) -> None:
-        """H, H_N and the cone rows, read after the first-order outputs (T: the terminal ones left)."""
-        nx, nv = self.nx, self.nv
-        ev.H = cols.take(nv * nv, (nv, nv))
-        ev.HN = T[: nx * nx].reshape(nx, nx)
+    def _hessian_blocks(self, ev: Evaluation, stage: list[np.ndarray], T: np.ndarray) -> None:
+        """H, H_N and the cone rows from the outputs after the first-order ones (T: the terminal ones left)."""
+        N, nx, nv = self.N, self.nx, self.nv
+        ev.H = stage[0].reshape(N, nv, nv).copy()
+        ev.HN = T[: nx * nx].reshape(nx, nx).copy()
         t = nx * nx
         ev.cone_r, ev.cone_J, ev.cone_JN = [], [], []
-        for nr, nrN in self.nr:
-            r = cols.take(nr, (nr,))
-            ev.cone_J.append(cols.take(nr * nv, (nr, nv)))
+        for j, (nr, nrN) in enumerate(self.nr):
+            r, Jr = stage[1 + 2 * j], stage[2 + 2 * j]
+            ev.cone_J.append(Jr.reshape(N, nr, nv).copy())
             rN, JN = T[t : t + nrN], T[t + nrN : t + nrN + nrN * nx].reshape(nrN, nx)
             t += nrN + nrN * nx
-            ev.cone_r.append(np.concatenate([r.ravel(), rN]))
-            ev.cone_JN.append(JN)
+            ev.cone_r.append(np.concatenate([r, rN]))
+            ev.cone_JN.append(JN.copy())

@@ -15,6 +15,7 @@ import casadi as ca
 import numpy as np
 
 from solvers.compiled import Compiled
+from solvers.sqp.qp.pattern import structural
 
 
 def _cholesky_solve(M: ca.SX, R: ca.SX) -> tuple[ca.SX, ca.SX]:
@@ -39,12 +40,15 @@ def _cholesky_solve(M: ca.SX, R: ca.SX) -> tuple[ca.SX, ca.SX]:
 
 
 @lru_cache(maxsize=None)
-def _stage(nx: int, nu: int) -> ca.Function:
-    """One step of the recursion: (P_{k+1}, H_k, A_kᵀ, B_kᵀ, b_{k+1}, floor) → (P_k, H̃_kᵀ, Δq_k, pivots)."""
+def _stage(nx: int, nu: int, a_pattern: tuple[int, ...] | None, b_pattern: tuple[int, ...] | None) -> ca.Function:
+    """One step of the recursion: (P_{k+1}, H_k, A_kᵀ, B_kᵀ, b_{k+1}, floor) → (P_k, H̃_kᵀ, Δq_k, pivots).
+
+    A_k and B_k are read on their structural nonzeros only (patterns as QPStructure's; None: dense).
+    """
     nv = nx + nu
     P, H = ca.SX.sym("P", nx, nx), ca.SX.sym("H", nv, nv)
     At, Bt, b, floor = ca.SX.sym("At", nx, nx), ca.SX.sym("Bt", nu, nx), ca.SX.sym("b", nx), ca.SX.sym("floor")
-    C = ca.horzcat(At.T, Bt.T)
+    C = ca.horzcat(structural(At.T, a_pattern), structural(Bt.T, b_pattern))
     PC = ca.mtimes(P, C)
     M = H + ca.mtimes(C.T, PC)
     Muz = M[nx:, :nx]
@@ -56,11 +60,16 @@ def _stage(nx: int, nu: int) -> ca.Function:
 
 
 class Riccati:
-    """riccati_convexify without projection, one compiled call: (H̃, H̃_N, Δq, P) or None where a pivot < floor."""
+    """riccati_convexify without projection, one compiled call: (H̃, H̃_N, Δq, P) or None where a pivot < floor.
 
-    def __init__(self, N: int, nx: int, nu: int, jit: bool = False) -> None:
+    ``convexify`` adds the active bounds' curvature first (convexify.active_curvature) in the same call.
+    """
+
+    def __init__(self, N: int, nx: int, nu: int, jit: bool = False, a_pattern: tuple[int, ...] | None = None,
+                 b_pattern: tuple[int, ...] | None = None) -> None:
         nv = nx + nu
         self.N, self.nx, self.nu, self.nv = N, nx, nu, nv
+        n = N * nv + nx
         # Inputs laid out so that the C-order ravel of the (N, ·, ·) NumPy arrays is their column-major one:
         # blocks stacked side by side, each transposed.
         H = ca.SX.sym("H", nv, nv * N)  # block k: H_kᵀ (= H_k)
@@ -69,30 +78,47 @@ class Riccati:
         Bt = ca.SX.sym("Bt", nu, nx * N)  # block k: B_kᵀ
         b = ca.SX.sym("b", nx, N + 1)
         floor = ca.SX.sym("floor")
-        stage = _stage(nx, nu)
-        P = HN - floor * ca.SX.eye(nx)
+        q, pen, centre = ca.SX.sym("q", n), ca.SX.sym("pen", n), ca.SX.sym("centre", n)
+        stage = _stage(nx, nu, a_pattern, b_pattern)
+        # The active bounds' term ½ ρ_j (d_j − c_j)²: ρ_j on the diagonal, −ρ_j c_j in q.
+        P = HN + ca.diag(pen[N * nv :]) - floor * ca.SX.eye(nx)
         Ht, Ps, dq, pivots = [None] * N, [None] * (N + 1), [None] * N, [None] * N
         Ps[N] = P
         for k in range(N - 1, -1, -1):  # unrolled at build time: the call has no loop
-            P, Ht[k], dq[k], pivots[k] = stage(P, H[:, k * nv : (k + 1) * nv], At[:, k * nx : (k + 1) * nx],
+            Hk = H[:, k * nv : (k + 1) * nv] + ca.diag(pen[k * nv : (k + 1) * nv])
+            P, Ht[k], dq[k], pivots[k] = stage(P, Hk, At[:, k * nx : (k + 1) * nx],
                                               Bt[:, k * nx : (k + 1) * nx], b[:, k + 1], floor)
             Ps[k] = P
-        self._f = Compiled("sqp_riccati", [H, HN, At, Bt, b, floor],
-                           [ca.horzcat(*Ht), ca.vertcat(*dq), ca.horzcat(*Ps), ca.vertcat(*pivots)], jit=jit,
+        qa = q - pen * centre
+        qt = ca.vertcat(qa[: N * nv] + ca.vertcat(*dq), qa[N * nv :])
+        self._f = Compiled("sqp_riccati", [H, HN, At, Bt, b, floor, q, pen, centre],
+                           [ca.horzcat(*Ht), qt, ca.horzcat(*Ps), ca.vertcat(*pivots)], jit=jit,
                            cse=False)  # CSE of the unrolled graph costs seconds; each stage had its own
+        self._zero = np.zeros(n)
+
+    def convexify(self, H: np.ndarray, HN: np.ndarray, A: np.ndarray, B: np.ndarray, b: np.ndarray, floor: float,
+                  q: np.ndarray, pen: np.ndarray,
+                  centre: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """(H̃, H̃_N, q̃, P) of the blocks with the curvature ``pen`` on the bounds d_j = ``centre``_j
+        (convexify.active_curvature), q̃ = q − pen·centre + Δq; None where a pivot < floor."""
+        N, nx, nv = self.N, self.nx, self.nv
+        Ht, qt, Ps, pivots = self._f.flat(H.ravel(), HN, A.ravel(), B.ravel(), b.ravel(), floor, q, pen, centre)
+        if not np.all(pivots >= floor):  # NaN included
+            return None
+        return Ht.reshape(N, nv, nv).copy(), floor * np.eye(nx), qt.copy(), Ps.reshape(N + 1, nx, nx).copy()
 
     def __call__(self, H: np.ndarray, HN: np.ndarray, A: np.ndarray, B: np.ndarray, b: np.ndarray,
                  floor: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
         """As riccati_convexify(H, HN, A, B, b, floor): H (N, nv, nv), A (N, nx, nx), B (N, nx, nu), b (N+1, nx)."""
-        N, nx, nv = self.N, self.nx, self.nv
-        Ht, dq, Ps, pivots = self._f.flat(H.ravel(), HN, A.ravel(), B.ravel(), b.ravel(), floor)
-        if not np.all(pivots >= floor):  # NaN included
+        out = self.convexify(H, HN, A, B, b, floor, self._zero, self._zero, self._zero)
+        if out is None:
             return None
-        return (Ht.reshape(N, nv, nv).copy(), floor * np.eye(nx), dq.copy(),
-                Ps.reshape(N + 1, nx, nx).copy())
+        Ht, HtN, qt, Ps = out
+        return Ht, HtN, qt[: self.N * self.nv], Ps
 
 
 @lru_cache(maxsize=8)
-def riccati_for(N: int, nx: int, nu: int, jit: bool = False) -> Riccati:
-    """The recursion for these dimensions, shared by every model that has them (it holds no OCP data)."""
-    return Riccati(N, nx, nu, jit)
+def riccati_for(N: int, nx: int, nu: int, jit: bool = False, a_pattern: tuple[int, ...] | None = None,
+                b_pattern: tuple[int, ...] | None = None) -> Riccati:
+    """The recursion for these dimensions and Jacobian patterns, shared by every model that has them (no OCP data)."""
+    return Riccati(N, nx, nu, jit, a_pattern, b_pattern)

@@ -73,9 +73,10 @@ class SQPSolver:
         def build():
             s = QPStructure(model.N, model.nx, model.nu, tuple(np.nonzero(np.isfinite(model.lbw))[0]),
                             tuple(np.nonzero(np.isfinite(model.ubw))[0]), cone_sizes, n_linear,
-                            tuple(np.nonzero(np.isfinite(model.lbw) & (model.lbw == model.ubw))[0]))
+                            tuple(np.nonzero(np.isfinite(model.lbw) & (model.lbw == model.ubw))[0]),
+                            model.a_pattern, model.b_pattern, model.h_pattern, model.hn_pattern)
             tol = self.options.qp_tol or max(1e-10, min(1e-9, 0.1 * self.options.tol))
-            return make_qp(self.qp_kind, s, tol, self.options.qp_max_iter, form)
+            return make_qp(self.qp_kind, s, tol, self.options.qp_max_iter, form, self.options.jit)
 
         return per_ocp(ocp, ("sqp-qp", self._owner, model.cones if with_cones else (), n_linear, form), build)
 

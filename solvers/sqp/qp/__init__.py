@@ -36,12 +36,16 @@ CONE_KINDS = ("clarabel", "cvxpy-clarabel")  # QP solvers that take a second-ord
 CONDENSED_KINDS = ("clarabel", "piqp")  # QP solvers with a condensed form
 
 
-def make_qp(kind: str, s: QPStructure, tol: float, max_iter: int, form: str = "sparse"):
-    """The QP solver object for a backend name ("clarabel", "piqp", "cvxpy-<solver>") and form (sparse, condensed)."""
+def make_qp(kind: str, s: QPStructure, tol: float, max_iter: int, form: str = "sparse", jit: bool = False):
+    """The QP solver object for a backend name ("clarabel", "piqp", "cvxpy-<solver>") and form (sparse, condensed).
+
+    ``jit``: the condensing compiled to C (solvers/sqp/qp/condensing.py).
+    """
     if form == "condensed":
         if kind not in CONDENSED_KINDS:
             raise ValueError(f"no condensed form for {kind!r}")
-        return CondensedClarabelQP(s, tol, max_iter) if kind == "clarabel" else CondensedPiqpQP(s, tol, max_iter)
+        adapter = CondensedClarabelQP if kind == "clarabel" else CondensedPiqpQP
+        return adapter(s, tol, max_iter, jit)
     if kind == "clarabel":
         return ClarabelQP(s, tol, max_iter)
     if kind == "piqp":

@@ -14,8 +14,9 @@ is dense, solved by PIQP's dense interface or by Clarabel with dense CSC blocks.
 gives d = T δu + t, the bound and objective-bound multipliers of its rows, and the equality
 multipliers y of the sparse QP from the stationarity of its state rows, backwards from N:
 y_N = −ρ_{z_N}, y_k = A_kᵀ y_{k+1} − ρ_{z_k}, with ρ the gradient of the rest of the Lagrangian.
-Building T costs O(N²·nx·nu) and the dense factorisation O((N·nu)³): a win for short horizons
-(solvers/sqp/solver.py, CONDENSE_MAX_N). A condensed QP that fails other than as infeasible is
+The condensing and the expansion are two CasADi functions (condensing.py; compiled C with the backend's
+``jit``), O(N²·nx²·nu) with the structural zeros of A_k, B_k (and of the Gauss-Newton H_k) skipped; the dense factorisation is O((N·nu)³): a win for
+short horizons (solvers/sqp/solver.py, CONDENSE_MAX_N). A condensed QP that fails other than as infeasible is
 solved again in the sparse form (_Fallback). QPSolution.time_s includes the condensing.
 """
 
@@ -24,109 +25,19 @@ from __future__ import annotations
 import numpy as np
 
 from solvers.sqp.qp.clarabel import ClarabelQP, _settings
+from solvers.sqp.qp.condensing import Condensing
 from solvers.sqp.qp.pattern import Pattern, QPData, QPSolution, QPStructure, Timer, dense_block
-from solvers.sqp.qp.piqp import configure
+from solvers.sqp.qp.piqp import configure, status_name
 
+__all__ = ["Condensing", "CondensedClarabelQP", "CondensedPiqpQP"]
 
-class Condensing:
-    """The map d = T δu + t of one subproblem and the dense data of the condensed QP (module docstring).
-
-    T and t are kept together as T_a = [T t], the map of (δu, 1): one product gives Tᵀ H T, Tᵀ H t
-    and d. T_a's input rows are constant and set once; each condense writes its state rows.
-    """
-
-    def __init__(self, s: QPStructure) -> None:
-        self.s = s
-        N, nx, nu, nv = s.N, s.nx, s.nu, s.nv
-        self.nU = nU = N * nu
-        self.iz = (np.arange(N + 1)[:, None] * nv + np.arange(nx)).ravel()
-        self.iu = (np.arange(N)[:, None] * nv + nx + np.arange(nu)).ravel()
-        lb, ub = np.zeros(s.n, bool), np.zeros(s.n, bool)
-        lb[list(s.finite_lb)], ub[list(s.finite_ub)] = True, True
-        self.lb_u, self.ub_u = lb[self.iu], ub[self.iu]
-        # State rows with a finite bound (z_0 has none: its step is b_0): first the fixed ones (equal
-        # bounds, equality rows of the condensed QP), then the others (inequality rows).
-        fixed = np.zeros(s.n, bool)
-        fixed[list(s.fixed)] = True
-        rows = np.nonzero((lb | ub)[self.iz])[0]
-        rows = rows[rows >= nx]
-        self.n_fixed = int(np.sum(fixed[self.iz][rows]))
-        self.rows = np.concatenate([rows[fixed[self.iz][rows]], rows[~fixed[self.iz][rows]]])
-        self._Ta = np.zeros((N, nv, nU + 1))
-        k, i = np.meshgrid(np.arange(N), np.arange(nu), indexing="ij")
-        self._Ta[k, nx + i, k * nu + i] = 1.0
-        self._Sa = np.zeros((N + 1, nx, nU + 1))  # [S_k t_z,k]: ∂d_{z_k}/∂(δu, 1)
-        self._Ea = np.zeros((N, nx, nU + 1))  # [B_k at column block k, b_{k+1}]
-        self._cols = (np.arange(N)[:, None] * nu + np.arange(nu)).ravel()
-
-    def condense(self, data: QPData) -> dict:
-        """Dense data of the condensed QP and the map T_a back to d (valid until the next condense)."""
-        s, nU = self.s, self.nU
-        N, nx, nu, nv = s.N, s.nx, s.nu, s.nv
-        Sa, Ea, Ta = self._Sa, self._Ea, self._Ta
-        b = data.b.reshape(N + 1, nx)
-        Ea[np.arange(N)[:, None], :, self._cols.reshape(N, nu)] = data.B.transpose(0, 2, 1)
-        Ea[:, :, nU] = b[1:]
-        Sa[0, :, nU] = b[0]
-        for k in range(N):
-            np.matmul(data.A[k], Sa[k], out=Sa[k + 1])
-            Sa[k + 1] += Ea[k]
-        Ta[:, :nx] = Sa[:N]
-        Tf = Ta.reshape(N * nv, nU + 1)
-        Ha = Tf.T @ (data.H @ Ta).reshape(N * nv, nU + 1) + Sa[N].T @ (data.HN @ Sa[N])
-        qa = Tf.T @ data.q[: N * nv] + Sa[N].T @ data.q[N * nv :]
-        Sz = Sa.reshape((N + 1) * nx, nU + 1)[self.rows]
-        # Only the upper triangle of Tᵀ H T is read (by both solvers): no symmetrisation.
-        out = {"H": Ha[:nU, :nU], "q": qa[:nU] + Ha[:nU, nU],
-               "xl": data.lb[self.iu], "xu": data.ub[self.iu],
-               "G": Sz[:, :nU], "gl": data.lb[self.iz][self.rows] - Sz[:, nU],
-               "gu": data.ub[self.iz][self.rows] - Sz[:, nU]}
-        if data.lin_g is not None and len(data.lin_g):
-            g = data.lin_g
-            ga = g[:, : N * nv] @ Tf + g[:, N * nv :] @ Sa[N]
-            out["lin_G"], out["lin_h"] = ga[:, :nU], data.lin_h - ga[:, nU]
-        cones = []
-        for r, J, JN in zip(data.cone_r, data.cone_J, data.cone_JN):
-            Ja = np.concatenate([(J @ Ta).reshape(-1, nU + 1), JN @ Sa[N]])
-            cones.append((r + Ja[:, nU], Ja[:, :nU]))
-        out["cones"] = cones
-        return out
-
-    def expand(self, data: QPData, c: dict, du: np.ndarray, lam_u: np.ndarray, lam_rows: np.ndarray,
-               nu: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(d, y, λ_b) of the sparse QP from the condensed solution (module docstring).
-
-        ``lam_u``: the input-bound multipliers, ``lam_rows`` the state-bound ones (> 0 at the upper
-        bound), ``nu`` the objective-bound multipliers (cones first, then linear rows).
-        """
-        s = self.s
-        N, nx, nv = s.N, s.nx, s.nv
-        x = np.append(du, 1.0)
-        v, vN = self._Ta @ x, self._Sa[N] @ x
-        d = np.concatenate([v.ravel(), vN])
-        lam_b = np.zeros(s.n)
-        lam_b[self.iu] = lam_u
-        lam_b[self.iz[self.rows]] = lam_rows
-        rho = data.q + lam_b + np.concatenate([(data.H @ v[:, :, None]).ravel(), data.HN @ vN])
-        for n_j, r, J, JN in zip(nu, data.cone_r, data.cone_J, data.cone_JN):
-            nr = J.shape[1]
-            e = r + np.concatenate([(J @ v[:, :, None]).ravel(), JN @ vN])
-            rho[: N * nv] += 2.0 * n_j * (e[: N * nr].reshape(N, 1, nr) @ J).ravel()
-            rho[N * nv :] += 2.0 * n_j * JN.T @ e[N * nr :]
-        if data.lin_g is not None and len(data.lin_g):
-            rho += nu[len(data.cone_r) :] @ data.lin_g
-        rz = rho[self.iz].reshape(N + 1, nx)
-        y = np.empty((N + 1, nx))
-        y[N] = -rz[N]
-        for k in range(N - 1, -1, -1):
-            y[k] = y[k + 1] @ data.A[k] - rz[k]
-        return d, y.ravel(), lam_b
+_EMPTY = np.zeros(0)
 
 
 class _Fallback:
     """The sparse adapter of the same QP, built on first use: the retry of a condensed QP that failed.
 
-    T_a grows with the products of the A_k: along unstable dynamics Tᵀ H T is much worse conditioned
+    T grows with the products of the A_k: along unstable dynamics Tᵀ H T is much worse conditioned
     than the sparse KKT system (measured: PIQP's dense solve at its iteration limit on a cold
     authors-lo-section5 LO stage 1, which the sparse solve takes).
     """
@@ -144,13 +55,13 @@ class _Fallback:
 class CondensedPiqpQP(_Fallback):
     """The condensed subproblem through PIQP's dense interface (linearised objective bounds only)."""
 
-    def __init__(self, s: QPStructure, tol: float, max_iter: int) -> None:
+    def __init__(self, s: QPStructure, tol: float, max_iter: int, jit: bool = False) -> None:
         import piqp
 
         if s.cone_sizes:
             raise ValueError("PIQP takes no cones: linearise the objective bounds")
         self.s, self._piqp, self.tol, self.max_iter = s, piqp, tol, max_iter
-        self.cond = Condensing(s)
+        self.cond = Condensing(s, jit)
         self._solver = self._sparse = None
 
     def _make_sparse(self):
@@ -158,20 +69,28 @@ class CondensedPiqpQP(_Fallback):
 
         return PiqpQP(self.s, self.tol, self.max_iter)
 
-    def solve(self, data: QPData) -> QPSolution:
-        s, clock = self.s, Timer()
-        c = self.cond.condense(data)
-        nf = self.cond.n_fixed
+    def _args(self, c: dict) -> dict:
+        """PIQP's data from the condensed QP: the box as it is, the fixed state rows as A, the others and the
+        linear rows as G (copies only where there are rows)."""
+        s, nf = self.s, self.cond.n_fixed
+        args = dict(P=c["H"], c=c["q"], x_l=c["xl"], x_u=c["xu"])  # H: Fortran order, as PIQP takes it
+        if nf:
+            args.update(A=np.asfortranarray(c["G"][:nf]), b=c["gl"][:nf])
         G, gl, gu = c["G"][nf:], c["gl"][nf:], c["gu"][nf:]
         if s.n_linear:
             G = np.vstack([G, c["lin_G"]])
             gl = np.concatenate([gl, np.full(s.n_linear, -np.inf)])
             gu = np.concatenate([gu, c["lin_h"]])
-        args = dict(P=np.asfortranarray(c["H"]), c=c["q"], x_l=c["xl"], x_u=c["xu"])
-        if nf:
-            args.update(A=np.asfortranarray(c["G"][:nf]), b=c["gl"][:nf])
         if len(gl):
             args.update(G=np.asfortranarray(G), h_l=gl, h_u=gu)
+        return args
+
+    def solve(self, data: QPData) -> QPSolution:
+        s, clock = self.s, Timer()
+        c = self.cond.condense(data)
+        nf = self.cond.n_fixed
+        args = self._args(c)
+        gl = args.get("h_l", ())
         if self._solver is None:
             solver = configure(self._piqp.DenseSolver(), self.tol, self.max_iter)
             solver.setup(args["P"], args["c"], args.get("A"), args.get("b"), args.get("G"), args.get("h_l"),
@@ -182,12 +101,12 @@ class CondensedPiqpQP(_Fallback):
         status = self._solver.solve()
         r = self._solver.result
         ok = status == self._piqp.PIQP_SOLVED
-        zg = np.asarray(r.z_u) - np.asarray(r.z_l) if len(gl) else np.zeros(0)
+        zg = np.asarray(r.z_u) - np.asarray(r.z_l) if len(gl) else _EMPTY
         nrow = len(self.cond.rows) - nf
-        lam_rows = np.concatenate([np.asarray(r.y) if nf else np.zeros(0), zg[:nrow]])
+        lam_rows = np.concatenate([np.asarray(r.y), zg[:nrow]]) if nf else zg[:nrow]
         du = np.array(r.x)
-        d, y, lam_b = self.cond.expand(data, c, du, np.asarray(r.z_bu) - np.asarray(r.z_bl), lam_rows, zg[nrow:])
-        sol = QPSolution(str(status).removeprefix("Status."), ok, d, y, lam_b, zg[nrow:].copy(),
+        d, y, lam_b = self.cond.expand(data, du, np.asarray(r.z_bu) - np.asarray(r.z_bl), lam_rows, zg[nrow:])
+        sol = QPSolution(status_name(status), ok, d, y, lam_b, zg[nrow:].copy(),
                          int(r.info.iter), clock())
         return self._sparse_retry(data, sol)
 
@@ -199,11 +118,11 @@ class CondensedClarabelQP(_Fallback):
     and lower bounds (±S), the cones [0; −J_c/t] (scaled to unit radius as in clarabel.py), the linear rows.
     """
 
-    def __init__(self, s: QPStructure, tol: float, max_iter: int) -> None:
+    def __init__(self, s: QPStructure, tol: float, max_iter: int, jit: bool = False) -> None:
         import clarabel
 
         self.s, self._clarabel, self.tol, self.max_iter = s, clarabel, tol, max_iter
-        self.cond = cond = Condensing(s)
+        self.cond = cond = Condensing(s, jit)
         nU = cond.nU
         self._ub, self._lb = np.nonzero(cond.ub_u)[0], np.nonzero(cond.lb_u)[0]
         nf = cond.n_fixed
@@ -270,7 +189,8 @@ class CondensedClarabelQP(_Fallback):
         if s.n_linear:
             parts.append(c["lin_G"].ravel())
             bparts.append(c["lin_h"])
-        return c["H"].ravel()[self._pidx], c["q"], np.concatenate(parts)[self._A.perm], np.concatenate(bparts)
+        # H is exactly symmetric (condensing.py): its column-major entries, read without a copy, are its row-major ones.
+        return c["H"].ravel(order="F")[self._pidx], c["q"], np.concatenate(parts)[self._A.perm], np.concatenate(bparts)
 
     _run = ClarabelQP._run
     _solve_values = ClarabelQP._solve_values
@@ -295,6 +215,6 @@ class CondensedClarabelQP(_Fallback):
         lam_rows[self._zl] -= z[o : o + len(self._zl)]
         nus = [z[row] / (2.0 * t * t) for row, t in zip(self._cone_rows, data.cone_t)]
         nus = np.array(nus + list(z[self._lin_row : self._lin_row + s.n_linear]))
-        d, y, lam_b = self.cond.expand(data, c, du, lam_u, lam_rows, nus)
+        d, y, lam_b = self.cond.expand(data, du, lam_u, lam_rows, nus)
         ok = status in ("Solved", "AlmostSolved")
         return self._sparse_retry(data, QPSolution(status, ok, d, y, lam_b, nus, int(r.iterations), clock()))

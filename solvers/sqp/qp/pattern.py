@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 
@@ -26,6 +27,13 @@ class QPStructure:
     cone_sizes: tuple[tuple[int, int], ...] = ()  # (nr stage, nr terminal) per cone-bounded objective
     n_linear: int = 0  # linearised objective bounds
     fixed: tuple[int, ...] = ()  # indices of d whose bounds are equal (a terminal set z_N = z̄): rows of the condensed QP
+    # Structural nonzeros of A_k and B_k (row-major flat indices; None: dense), the dynamics' Jacobian sparsity:
+    # the condensing skips the products with its zeros (entries outside are taken as zero).
+    a_pattern: tuple[int, ...] | None = None
+    b_pattern: tuple[int, ...] | None = None
+    # Structural nonzeros of H_k and H_N where they are fixed (the Gauss-Newton Hessian; symmetric patterns), or None.
+    h_pattern: tuple[int, ...] | None = None
+    hn_pattern: tuple[int, ...] | None = None
 
     @property
     def nv(self) -> int:
@@ -75,6 +83,14 @@ class QPSolution:
     # penalty's (|y| = μ), not estimates of the problem's.
     loose_rows: np.ndarray | None = None
     loose_bounds: np.ndarray | None = None
+
+
+def structural(M: ca.SX, nonzeros: tuple[int, ...] | None) -> ca.SX:
+    """M with structural zeros outside ``nonzeros`` (row-major flat indices, as QPStructure.a_pattern; None: M)."""
+    if nonzeros is None:
+        return M
+    rows, cols = np.divmod(np.array(nonzeros, dtype=int), M.shape[1])
+    return ca.project(M, ca.Sparsity.triplet(M.shape[0], M.shape[1], rows.tolist(), cols.tolist()))
 
 
 def failed_solution(s: QPStructure, status: str, elapsed: float) -> QPSolution:

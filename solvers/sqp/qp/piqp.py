@@ -15,6 +15,17 @@ from solvers.sqp.qp.pattern import (
 )
 
 
+_NAMES: dict = {}
+
+
+def status_name(status) -> str:
+    """PIQP's status as text without the enum's prefix ("PIQP_SOLVED"): str() of a pybind11 enum costs microseconds."""
+    name = _NAMES.get(status)
+    if name is None:
+        name = _NAMES[status] = str(status).removeprefix("Status.")
+    return name
+
+
 def configure(solver, tol: float, max_iter: int):
     """PIQP's settings for the SQP's subproblems (sparse or dense solver): quiet, tol on every residual."""
     st = solver.settings
@@ -80,5 +91,5 @@ class PiqpQP:
         r = self._solver.result
         ok = status == self._piqp.PIQP_SOLVED
         nus = np.asarray(r.z_u) - np.asarray(r.z_l) if s.n_linear else np.array([])
-        return QPSolution(str(status).removeprefix("Status."), ok, np.array(r.x), np.array(r.y),
+        return QPSolution(status_name(status), ok, np.array(r.x), np.array(r.y),
                           np.asarray(r.z_bu) - np.asarray(r.z_bl), nus, int(r.info.iter), clock())
