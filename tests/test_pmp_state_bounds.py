@@ -164,3 +164,16 @@ def test_terminal_inequality_is_refused():
     z0, P, cold = pb.start()
     r = make_solver("pmp-newton").solve(pb.ocp, z0, P, Scalarization((1.0, 0.0)), cold)
     assert not r.success and r.status == "unsupported: terminal inequality"
+
+
+def test_lo_stage_2_with_the_terminal_set_does_not_fall_back_to_the_stage_1_plan():
+    """paper-lo-terminal's stage 2 (J1 ≤ J1* + ε beside ξ̃_N = 0): the active bound is a row of the KKT step with the
+    terminal set (Functions.kkt_step), ν moves with μ. With μ fixed per inner solve and ν by ν ← ν + ρ(J1 − δ) alone,
+    stage 2 failed on 42 of 100 steps (here steps 1 and 26 …: ε ~ 1e-5 takes ν ~ 1e6 … 1e7, which ρ up to 1e13 did not
+    reach, and ρ_x grew to 1e14), and the stage-1 plan was applied instead; measured none of 100 with the KKT rows."""
+    pb = problem_for("paper-lo-terminal")
+    log = run_closed_loop(pb, make_solver("pmp-newton"), steps=30)
+    fallbacks = [(k, r["status"]) for k, r in enumerate(log.rows[:-1]) if str(r["status"]).startswith("stage 2:")]
+    assert not fallbacks, fallbacks
+    nu = [r["nu"] for r in log.rows[:-1] if r["success"] and r.get("nu") is not None]
+    assert max(nu) > 1e5  # the degenerate regime was reached (IPOPT's ν there: 1e5 … 1e7)

@@ -10,11 +10,15 @@ State equalities lb = ub = z̄ (ξ̃_N = 0 in the error coordinates; a log-barri
 ‖g‖∞ ≤ ``al_tol``·max(1, |z̄|) (1e-9: the terminal states within 1e-9 of the set move the objective by
 ~1e-9·|μ| ~ 1e-5, 1e-10 relative, far below the barrier's bias); ρ_x starts at ``al_rho_states`` and
 grows ×10 alike. μ starts from the guess's lam_z (the previous solve's, shifted) where it has one.
-Both sets are updated after each inner solve, which stops when both are within tolerance. In pmp-newton's warm
-starts without objective bounds the inner solve itself moves μ: each Newton iteration is the KKT step in (U, μ)
+Both sets are updated after each inner solve, which stops when both are within tolerance; a penalty grows only
+while its own violation is above tolerance (ρ_x grew ×10 per outer iteration while ν alone converged). In
+pmp-newton's warm starts the inner solve itself moves μ: each Newton iteration is the KKT step in (U, μ)
 (solvers.pmp.functions.Functions.kkt_step) and it ends only with ‖g‖∞ ≤ ``al_tol``, so one outer iteration
 usually suffices (paper-ws-terminal: median 3 Newton iterations per step, against 13 over ~15 outer iterations
-with μ fixed, each cutting ‖g‖ by ~4.2, just above the ×10 rule's factor 4).
+with μ fixed, each cutting ‖g‖ by ~4.2, just above the ×10 rule's factor 4). Beside objective bounds (LO stage 2)
+the active bounds are rows of that KKT system too and ν moves with μ (Δν): the first-order ν ← ν + ρ(J − δ)
+alone needed ρ up to 1e10 … 1e13 to bring ν from 0 to the 1e6 … 1e7 that J1 ≤ J1* + ε, ε ~ 1e-5, takes
+(paper-lo-terminal), and failed.
 """
 
 from __future__ import annotations
@@ -63,9 +67,9 @@ def augmented_lagrangian(fun: Functions, U: np.ndarray, theta: Theta, guess: Gue
             theta.mu = theta.mu + theta.rho_x * states.residual(Z).T
         if violation <= o.al_tol and violation_x <= o.al_tol:
             return U, "converged", total, True
-        if violation > SLOW * previous:  # too slow: a stiffer penalty
+        if violation > o.al_tol and violation > SLOW * previous:  # too slow: a stiffer penalty
             theta.rho *= 10.0
-        if violation_x > SLOW * previous_x:
+        if violation_x > o.al_tol and violation_x > SLOW * previous_x:
             theta.rho_x *= 10.0
         previous, previous_x = violation, violation_x
     return U, "maximum outer iterations", total, False

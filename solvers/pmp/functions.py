@@ -215,8 +215,11 @@ class Functions(InputBounds):
         # Riccati's further right-hand sides (the multiplier step of newton_step). Rows in the order of
         # self.equality_index, (stage k − 1, component j) pairs of states.eq.
         self.equality_index = np.nonzero(self.states.eq)
-        n_eq = len(self.equality_index[0]) if not bounded else 0
-        self.kkt = n_eq > 0  # the KKT step on the equalities (kkt_step); not beside objective bounds (LO stage 2)
+        n_eq = len(self.equality_index[0])
+        # The KKT step on the equalities (kkt_step), beside objective bounds too (LO stage 2, whose active bounds are
+        # further rows of the KKT system): with μ fixed per inner solve there, paper-lo-terminal's stage 2 failed on 42
+        # of 100 steps (ν ~ 1e6 … 1e7 on J1 ≤ J1* + ε, ε ~ 1e-5, the terminal multipliers as large, ρ_x grown to 1e14).
+        self.kkt = n_eq > 0
         if n_eq:
             g = ca.vertcat(*[Z[r + 1][j] for r, j in zip(*self.equality_index)])
             self._equality_jacobian = Compiled("pmp_equality_jacobian", ins, [ca.jacobian(g, ca.vec(U))])
@@ -285,12 +288,17 @@ class Functions(InputBounds):
         couples all stages) by Sherman-Morrison-Woodbury on the same factorisation H: with y = −H⁻¹H_ω and
         the columns of Y = H⁻¹Gᵀ, G the rows ∇J_jᵀ, d = y − Y (I/ρ + G Y)⁻¹ G y.
 
+        Active objective bounds (ν_j + ρ(J_j − δ_j) > 0) beside state equalities are held as equalities J_j = δ_j in
+        the same KKT system (rows G, columns (H + ρGᵀG)⁻¹Gᵀ by the same SMW), their multiplier step Δν returned with
+        Δμ; a bound whose multiplier ν_j + Δν_j + ρ(J_j − δ_j) the step makes negative is left to its AL term alone.
+
         State equalities g = z − z̄ (the terminal set): the step of the KKT system of min Φ s.t. g = 0 in
         (U, μ), [H G_xᵀ; G_x 0] (d, Δμ) = −(H_ω, g), H the Hessian of Φ with the AL term (ρ_x G_xᵀG_x in it)
         and G_x = ∂g/∂U: with X = H⁻¹G_xᵀ (further right-hand sides of the same recursion, SMW-corrected
         as y), Δμ = (G_x X)⁻¹ (g + G_x y) and d = y − X Δμ, the Newton step of Φ at the multipliers μ + Δμ
         whose linearised rollout meets g + G_x d = 0. The multiplier step is returned as (Δμ (nx, N),
-        ΔH_ω = G_xᵀΔμ (nu, N), ΔΦ = Δμᵀg) for the caller to apply (theta.mu += Δμ); None without equalities.
+        ΔH_ω = G_xᵀΔμ + GᵀΔν (nu, N), ΔΦ = Δμᵀg + Δνᵀ(J − δ), Δν (n_bounded)) for the caller to apply
+        (theta.mu += Δμ, theta.nu += Δν); None without equalities.
         """
         N, nx, nu = self._sizes
         c_eff, active = self._effective(th, J)
@@ -336,26 +344,43 @@ class Functions(InputBounds):
             coef = np.linalg.solve(S, G @ y)
             d = (y - Y @ coef).reshape(d.shape, order="F")
             dz = dz - YZ @ coef
-            if n_eq:
-                coef_x = np.linalg.solve(S, G @ X)
-                X = X - Y @ coef_x
-                XZ = XZ - YZ.reshape(nx * N, -1, order="F") @ coef_x
+            if n_eq:  # the columns (H + ρ GᵀG)⁻¹ [G_xᵀ, Gᵀ] of the equalities and the active objective bounds
+                YZ = YZ.reshape(nx * N, -1, order="F")
+                coef_x = np.linalg.solve(S, G @ np.hstack([X, Y]))
+                X = np.hstack([X, Y]) - Y @ coef_x
+                XZ = np.hstack([XZ, YZ]) - YZ @ coef_x
         step_mu = None
         if n_eq:
             g = Z[cols, rows + 1] - self.states.lb[rows, cols]
+            A, c = Gx, g
+            if G is not None:  # the active objective bounds J_j = δ_j as further rows of the KKT system
+                A = np.vstack([Gx, G])
+                c = np.concatenate([g, (np.ravel(J)[list(self.bounded)] - th.delta)[active]])
+            dlam = self._multiplier_step(A, X, c, d.ravel(order="F"))
+            dnu = np.zeros(n_b)
+            if G is not None:
+                dnu[active] = dlam[n_eq:]
+                if np.any(active & (th.nu + dnu + th.rho * (np.ravel(J)[list(self.bounded)] - th.delta) < 0)):
+                    # A bound whose multiplier the step makes negative: not held as an equality (the AL term alone)
+                    A, c, X, XZ, dnu = Gx, g, X[:, :n_eq], XZ[:, :n_eq], np.zeros(n_b)
+                    dlam = self._multiplier_step(A, X, c, d.ravel(order="F"))
             y = d.ravel(order="F")
-            try:
-                dmu = np.linalg.solve(Gx @ X, g + Gx @ y)
-            except np.linalg.LinAlgError:  # dependent equalities (G_x rank deficient): the least-squares step
-                dmu = np.linalg.lstsq(Gx @ X, g + Gx @ y, rcond=None)[0]
-            d = (y - X @ dmu).reshape(d.shape, order="F")
-            dz = dz - (XZ @ dmu).reshape(dz.shape, order="F")
+            d = (y - X @ dlam).reshape(d.shape, order="F")
+            dz = dz - (XZ @ dlam).reshape(dz.shape, order="F")
             Dmu = np.zeros((nx, N))
-            Dmu[cols, rows] = dmu
-            step_mu = (Dmu, (Gx.T @ dmu).reshape(F.shape, order="F"), float(dmu @ g))
+            Dmu[cols, rows] = dlam[:n_eq]
+            step_mu = (Dmu, (A.T @ dlam).reshape(F.shape, order="F"), float(dlam @ c), dnu)
         # the state response δz_k of the linearised dynamics to d, δz_0 = 0
         dz = np.concatenate([np.zeros((nx, 1)), dz[:, :-1]], axis=1)
         return d, exact, (K, d - np.einsum("kij,jk->ik", K, dz), Z), step_mu
+
+    @staticmethod
+    def _multiplier_step(A: np.ndarray, X: np.ndarray, c: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Δλ = (A X)⁻¹ (c + A y): the multipliers' step of the KKT system (least squares where A X is singular)."""
+        try:
+            return np.linalg.solve(A @ X, c + A @ y)
+        except np.linalg.LinAlgError:  # dependent rows (A rank deficient): the least-squares step
+            return np.linalg.lstsq(A @ X, c + A @ y, rcond=None)[0]
 
     def trial(self, U: np.ndarray, th: Theta, feedback: tuple, alpha: float) -> np.ndarray:
         """U(α) = (ū_k + α k̃_k + K_k (z_k(α) − z̄_k))_k along h from x̂, ``feedback`` = (K, k̃, Z̄) of newton_step.

@@ -96,16 +96,16 @@ def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: 
         d, _, feedback, step_mu = fun.kkt_step(U, theta, gamma, F, Z, Lam, J)
         if not np.all(np.isfinite(d)):
             return U, "non-finite evaluation", it, False
-        mu = theta.mu
-        if step_mu is not None:  # state equalities: the KKT step's multipliers, Φ and H_ω at them (linear in μ)
-            theta.mu = mu + step_mu[0]
+        mu, nu = theta.mu, theta.nu
+        if step_mu is not None:  # state equalities: the KKT step's multipliers, Φ and H_ω at them (linear in μ, ν)
+            theta.mu, theta.nu = mu + step_mu[0], nu + step_mu[3]
             F, Phi = F + step_mu[1], Phi + step_mu[2]
         slope = float(np.sum(F * d))
         # Near an active bound H_ω cannot be computed better than ~λ²·eps·|u|/γ (the gap
         # u − lb ≈ γ/λ loses digits): the iteration also ends when the Newton step is
         # negligible or the decrease it predicts is below the precision of Φ.
         negligible = np.max(np.abs(d)) <= STEP_TOL * max(1.0, float(np.max(np.abs(U))))
-        if negligible or -slope <= 1e3 * EPS * max(1.0, abs(Phi)):
+        if negligible or -slope <= 1e3 * EPS * _magnitude(fun, theta, Phi, Z):
             violation = fun.states.violation(Z)
             if kkt and not negligible and violation > o.al_tol:
                 # The state equalities still off, by a step whose change of Φ is below Φ's precision: the KKT
@@ -123,7 +123,7 @@ def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: 
             F, Phi, Z, Lam, J = fun.residual(U, theta, gamma)
             continue
         step, trial, evaluated = _backtrack(fun, U, d, feedback, theta, gamma, Phi, slope)
-        if step < MIN_STEP or Phi - evaluated[1] <= 10 * EPS * max(1.0, abs(Phi)):
+        if step < MIN_STEP or Phi - evaluated[1] <= 10 * EPS * _magnitude(fun, theta, Phi, Z):
             # Φ cannot decrease any further in floating point: accept if stationary enough.
             ok = bool(np.all(np.abs(F) <= 1e3 * (tol + fun.rounding(U, gamma)))) and theta.relax == 0
             return U, "converged" if ok else "line search failed", it, ok
@@ -132,12 +132,26 @@ def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: 
         if step_mu is not None and step < 1:
             # The multipliers take the primal step's share of theirs (as IPOPT's equality multipliers do): a full
             # Δμ with a short primal step cycled on authors-lo-section5's relaxed cold start (‖H_ω‖∞ 0.1 ↔ 0.3).
-            theta.mu = mu + step * step_mu[0]
+            theta.mu, theta.nu = mu + step * step_mu[0], nu + step * step_mu[3]
             F, Phi, Z, Lam, J = fun.residual(U, theta, gamma)
         if theta.relax > 0 and fun.states.inside(Z, theta.relax):  # the relaxation inactive: exact from here on
             theta.relax = 0.0
             F, Phi, Z, Lam, J = fun.residual(U, theta, gamma)
     return U, "maximum iterations", max_iter, False
+
+
+def _magnitude(fun: Functions, theta: Theta, Phi: float, Z: np.ndarray) -> float:
+    """The scale of Φ's rounding error: max(1, |Φ|), plus Σ|μ|·max(1, |z|) over the state equalities.
+
+    The term μᵀg (g = z − z̄) carries the rounding of z times μ, which is not small beside Φ where the
+    multipliers are large: with LO stage 2's degenerate bound (J1 ≤ J1* + ε, ε ~ 1e-5, beside ξ̃_N = 0) μ reaches
+    2e6 and Φ ~ 1e3 varies by ~1e-9 between evaluations of the same point, which a bound of eps·|Φ| ~ 2e-13 mistook
+    for a decrease still to be made (the line search failed at ‖g‖∞ = 5e-11, |J1 − δ| = 7e-11).
+    """
+    scale = max(1.0, abs(Phi))
+    if fun.states.equalities:
+        scale += float(np.sum(np.abs(theta.mu) * np.maximum(1.0, np.abs(Z[:, 1:]))))
+    return scale
 
 
 _OUTSIDE = f"states outside their bounds (relaxed barrier down to {MIN_RELAX:g})"
