@@ -67,6 +67,16 @@ def _apply(root, file, how, key, value, cut):
         path.write_text("\n".join(lines) + "\n")
 
 
+@pytest.fixture(autouse=True)
+def _coarse_figures(monkeypatch):
+    """PNGs at 20 dpi: every plotting call still runs on the damaged data, at a fraction of the pixels
+    (a fully rendered report cost about 7 s at the reports' 110-120 dpi, 41 of the 200 cases)."""
+    from matplotlib.figure import Figure
+
+    savefig = Figure.savefig
+    monkeypatch.setattr(Figure, "savefig", lambda self, *args, **kw: savefig(self, *args, **{**kw, "dpi": 20}))
+
+
 def _case(tmp_path_factory, capsys, hits: list, reseal: bool) -> None:
     base = tmp_path_factory.mktemp("case")
     root = write_results(base / "results")
