@@ -80,7 +80,12 @@ def robust_reference(case: str) -> tuple:
 def robust_run(case: str, backend: str) -> dict:
     """{stage: (result, relative objective gap to IPOPT, KKT residual)}: one solver, the three stages in turn."""
     pb, z0, P, cold, refs = robust_reference(case)
-    solver = make_solver(backend, TIGHT if backend.startswith("sqp") else {})
+    options = dict(TIGHT) if backend.startswith("sqp") else {}
+    if configuration(backend).backend.options.has("jit"):
+        # Each case is a new problem structure: compiling it to C would cost seconds a case on an empty
+        # cache (pmp-newton's default) and test the compiler; CasADi's VM runs the same functions.
+        options["jit"] = False
+    solver = make_solver(backend, options)
     out, own1 = {}, None
     for stage in STAGES:
         scal, ref = refs[stage]
