@@ -83,10 +83,8 @@ def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: 
         kkt = fun.kkt and theta.kkt and theta.relax == 0
         feasible = not kkt or fun.states.violation(Z) <= o.al_tol
         if np.all(np.abs(F) <= tol + fun.rounding(U, gamma)) and feasible:
-            if theta.relax == 0:
-                return U, "converged", it, True
-            if not _tighten(fun, Z, theta):
-                return U, _OUTSIDE, it, False
+            if theta.relax == 0 or not _tighten(fun, Z, theta):
+                return _solved(U, theta, it)
             F, Phi, Z, Lam, J = fun.residual(U, theta, gamma)
             continue
         if it == max_iter:
@@ -116,10 +114,8 @@ def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: 
                     U = trial
                     F, Phi, Z, Lam, J = evaluated
                     continue
-            if theta.relax == 0:
-                return U, "converged", it, True
-            if not _tighten(fun, Z, theta):
-                return U, _OUTSIDE, it, False
+            if theta.relax == 0 or not _tighten(fun, Z, theta):
+                return _solved(U, theta, it)
             F, Phi, Z, Lam, J = fun.residual(U, theta, gamma)
             continue
         step, trial, evaluated = _backtrack(fun, U, d, feedback, theta, gamma, Phi, slope)
@@ -155,6 +151,12 @@ def _magnitude(fun: Functions, theta: Theta, Phi: float, Z: np.ndarray) -> float
 
 
 _OUTSIDE = f"states outside their bounds (relaxed barrier down to {MIN_RELAX:g})"
+
+
+def _solved(U: np.ndarray, theta: Theta, it: int) -> tuple:
+    """The outcome at a solution of the barrier problem: converged where it is exact, else (the relaxation could
+    not be tightened further, _tighten) outside the state bounds."""
+    return (U, "converged", it, True) if theta.relax == 0 else (U, _OUTSIDE, it, False)
 
 
 def _tighten(fun: Functions, Z: np.ndarray, theta: Theta) -> bool:
