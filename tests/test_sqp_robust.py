@@ -283,6 +283,43 @@ def test_terminal_set_solves_through_elastic_subproblems(name, qp):
     assert np.max(np.abs(r.Z - pb.ocp.rollout(z0, r.U))) <= 1e-8
 
 
+@pytest.mark.parametrize("name", ["paper-lo-terminal", "authors-lo-section5"])
+def test_terminal_set_closed_loop_converges_where_the_reduced_hessian_is_nearly_singular(name):
+    """LO stage 1 beside a terminal set: the reduced Hessian has a zero eigenvalue next to ones of 4e-5, and the
+    inertia shift must stay below them (convexify.SHIFTS). From 1e-8 of the diagonal (2e-3) steps 1 and 2 ended
+    at max_iter with the KKT residual falling 2 % per full step; from 1e-12 every step converges."""
+    from bench.closed_loop import run_closed_loop
+
+    table = run_closed_loop(problem_for(name), make_solver("sqp-piqp"), steps=3).table().iloc[:-1]
+    assert table.success.all(), list(table.status)
+    # (authors-lo-section5's first stage 2 starts at the stage-1 optimum and falls back to its plan: SQP_XFAIL)
+    assert not any(s.startswith("stage 1:") for s in table.status), list(table.status)
+
+
+def test_multipliers_of_a_nearly_degenerate_qp_stay_out_of_the_hessian():
+    """authors-lo-section5's cold LO stage 1: the third QP's multipliers reach 5e11 (a terminal set beside active
+    bounds); taken into the Hessian, its diagonal went to 1e22 and every later QP to PIQP's iteration limit
+    (qp_failed after 7 iterations). Above loop.MULTIPLIER_LIMIT times the elastic penalty the step moves w alone."""
+    from solvers.sqp import loop
+
+    pb, z0, P, cold, refs = robust_reference("builtin:authors-lo-section5")
+    scal, ref = refs["lo1"]
+    solver = make_solver("sqp-piqp", {**TIGHT, "jit": False})
+    lam = []
+    original = loop.Iteration._evaluate
+    def evaluate(self):
+        lam.append(float(np.max(np.abs(self.lam))))
+        return original(self)
+    loop.Iteration._evaluate = evaluate
+    try:
+        r = solver.solve(pb.ocp, z0, P, scal, cold)
+    finally:
+        loop.Iteration._evaluate = original
+    assert r.success, r.status
+    assert abs(r.objective - ref.objective) <= 1e-6 * abs(ref.objective)
+    assert max(lam) < 1e9, max(lam)
+
+
 def test_elastic_qp_is_the_qp_where_that_is_feasible():
     """With a large μ the Sℓ1QP's solution is the feasible QP's (exact penalty), its slacks zero."""
     from solvers.sqp.qp.elastic import solve_elastic

@@ -22,7 +22,8 @@ correction (option: a non-monotone ℓ1-merit line search). A subproblem without
 (a terminal set out of the linearised reach, a linearised J_j ≤ δ_j the model cannot meet, or one
 the QP solver could not solve) is replaced by its elastic form (Sℓ1QP, solvers/sqp/qp/elastic.py:
 ℓ1-penalised slacks on the dynamics rows and the objective bounds) until its slacks vanish; an
-elastic step moves the iterate only (its multipliers are the penalty's). Termination on the KKT residual,
+elastic step moves the iterate only (its multipliers are the penalty's), as does a step whose multipliers
+exceed loop.MULTIPLIER_LIMIT times the elastic penalty (a nearly degenerate linearisation). Termination on the KKT residual,
 scaled like IPOPT's (tol, default 1e-8). Mode "rti": one Gauss-Newton QP from the guess (the
 shifted previous solution), full step (the elastic QP's where the QP has no feasible point); a step that leaves dynamics defects above loop.RTI_MAX_DEFECT
 keeps its inputs and takes its states from their rollout (stat ``rti_rollouts``), which stops RTI's

@@ -91,7 +91,12 @@ def riccati_convexify(H: np.ndarray, HN: np.ndarray, A: np.ndarray, B: np.ndarra
 # H + δI before the per-stage projection of M_uu,k; the smallest that makes the recursion succeed is kept.
 # Larger shifts slow the iteration to a crawl (measured: δ from 1e-4 up, 15 of 51 cold solves pass);
 # the projection alone, or block mirroring, end in other local minima more often (41, 38 of 51; 42 here).
-SHIFTS = tuple(10.0 ** e for e in range(-8, -4))
+# A shift far above the reduced Hessian's small eigenvalues crawls too, where the solution is nearly singular
+# (a terminal set beside a flat objective): on authors-lo-section5's stage 1 the reduced Hessian has 0 and
+# 4e-5 … 131 beside a largest diagonal entry of 2e5, and δ from 1e-8 (2e-3) cut the KKT residual by 2 % per
+# full step, to max_iter. From 1e-12, 100-step closed loops fail 0 of 100 steps on paper-lo-terminal (96 and 94
+# before, PIQP and Clarabel) and 1 on authors-lo-section5 (33 and 19); the WS scenarios are unchanged.
+SHIFTS = tuple(10.0 ** e for e in range(-12, -4))
 PROJECT = True
 ACTIVE_RHO = (1.0, 1e3, 1e6)  # curvature on the active bounds, relative to the Hessian's diagonal: tried in turn
 

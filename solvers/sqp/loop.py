@@ -6,7 +6,8 @@ residual (kkt.py), assembles the QP (convexify.py) and solves it, finds the step
 J_j ≤ δ_j and the exact Hessian, the linearised bound takes over once the KKT residual
 is below ``cone_switch`` after a full step, or when the cone QP fails numerically. A subproblem
 that fails (no feasible point, or the solver's numerical failure) is solved in its elastic form
-(solvers/sqp/qp/elastic.py) until the elastic slacks vanish; elastic steps leave the multipliers.
+(solvers/sqp/qp/elastic.py) until the elastic slacks vanish; elastic steps leave the multipliers, and so
+do steps whose multipliers dwarf the elastic penalty (MULTIPLIER_LIMIT).
 """
 
 from __future__ import annotations
@@ -38,6 +39,13 @@ ELASTIC_SLACK = 1e-9  # linearised infeasibility Σ slacks below which the next 
 # 196 of 200 steps, and the same with acados' RTI). The rollout keeps the step's inputs and makes the plan
 # consistent. A defect of 1 is far above what RTI leaves on the paper's scenarios, so there RTI is unchanged.
 RTI_MAX_DEFECT = 1.0
+# A QP whose multipliers exceed this many times the elastic penalty μ has a nearly degenerate linearisation: its
+# step is taken, its multipliers are not, as for an elastic step. Taken into the next Hessian they wreck it
+# (measured: authors-lo-section5's cold LO stage 1, a terminal set beside active bounds: |λ| 5e11 after the
+# third QP, then the Hessian's diagonal at 1e22 and every QP at PIQP's iteration limit). Solving such QPs in
+# their elastic form instead cost offset:waypoints' LO stage 2 IPOPT's minimum (4.5e-2 above it, where its
+# plain QPs with |λ| 1e11 reach it).
+MULTIPLIER_LIMIT = 1e3
 
 
 def _multipliers(a: np.ndarray | None, shape: tuple) -> np.ndarray:
@@ -203,6 +211,12 @@ class Iteration:
                 return elastic, None
         return sol, Ps
 
+    def _degenerate(self, sol: QPSolution) -> bool:
+        """Multipliers above MULTIPLIER_LIMIT times the elastic penalty μ (see there)."""
+        mu = ELASTIC_MU * max(1.0, float(np.max(np.abs(self.q))))
+        big = max(np.max(np.abs(sol.y)), np.max(np.abs(sol.lam_b)), np.max(np.abs(sol.nu), initial=0.0))
+        return not big <= MULTIPLIER_LIMIT * mu
+
     def _solve_elastic(self) -> QPSolution | None:
         """The Sℓ1QP (solvers/sqp/qp/elastic.py) at w with mirrored blocks; sets self.elastic, None where it fails.
 
@@ -286,10 +300,11 @@ class Iteration:
         w = np.clip(self.w + alpha * sol.d, model.lbw, model.ubw)
         w[: model.nx] = self.data.x0  # d_z0 = 0 up to the QP's rounding: keep z_0 = x̂ exact
         self.w, self.alpha = w, alpha
-        if sol.loose_rows is not None:
+        if sol.loose_rows is not None or self._degenerate(sol):
             # An elastic step is a restoration step: its multipliers are the penalty's (|y| = μ on the relaxed
             # rows, anywhere in [−μ, μ] on the others), not estimates of the problem's, and used in the next
-            # Hessian they wreck it (measured: |λ| 1e7 → 1e16 in four iterations). The iterate moves alone.
+            # Hessian they wreck it (measured: |λ| 1e7 → 1e16 in four iterations). The iterate moves alone; so it
+            # does after a nearly degenerate QP (MULTIPLIER_LIMIT).
             return
         nu = sol.nu
         self.lam = self.lam + alpha * (y - self.lam)
