@@ -320,6 +320,37 @@ def test_multipliers_of_a_nearly_degenerate_qp_stay_out_of_the_hessian():
     assert max(lam) < 1e9, max(lam)
 
 
+def test_lo_stage2_refreshes_its_multipliers_after_a_failed_line_search():
+    """authors-lo, steps 60-65: LO stage 2's first full step left J1 ≤ δ inactive (ν → 3e-7), the next Hessian had no
+    ν ∇²J1 and no step length reduced J1's excess (line_search_failed on 6 steps). The QP's multipliers then
+    rebuild the subproblem at the same iterate (loop.Iteration._refresh_multipliers)."""
+    from bench.closed_loop import run_closed_loop
+
+    table = run_closed_loop(problem_for("authors-lo"), make_solver("sqp-piqp"), steps=62).table().iloc[:-1]
+    assert table.success.all(), [(k, s) for k, s in enumerate(table.status) if "failed" in s]
+
+
+@pytest.mark.parametrize("qp", ["clarabel", "piqp"])
+@pytest.mark.parametrize("form", ["condensed", "sparse"])
+def test_a_solve_does_not_depend_on_the_solves_before_it(qp, form):
+    """The QP solvers are set up afresh at each SQP solve: the same solve after others gives the same bits.
+    (Updated in place across solves, Clarabel kept the equilibration of an earlier step's data: at paper-lo's step
+    185 and authors-lo's step 83 its steps were cut to α ≈ 5e-10 until max_iter.)"""
+    pb = problem_for("paper-lo")
+    z0, P, cold = pb.start()
+    first = make_solver("ipopt").solve(pb.ocp, z0, P, Scalarization((1.0, 0.0)), cold)
+    lo2 = Scalarization((0.0, 1.0), ((0, 1.01 * float(first.J[0])),))
+    guess = Guess(first.Z, first.U)
+    solver = make_solver(f"sqp-{qp}", {"qp_form": form})
+    a = solver.solve(pb.ocp, z0, P, lo2, guess)
+    solver.solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)
+    solver.solve(pb.ocp, z0 + 0.05, P, lo2, guess)
+    b = solver.solve(pb.ocp, z0, P, lo2, guess)
+    assert a.success, a.status
+    assert a.iterations == b.iterations
+    assert np.array_equal(a.U, b.U) and np.array_equal(a.nu, b.nu)
+
+
 def test_elastic_qp_is_the_qp_where_that_is_feasible():
     """With a large μ the Sℓ1QP's solution is the feasible QP's (exact penalty), its slacks zero."""
     from solvers.sqp.qp.elastic import solve_elastic

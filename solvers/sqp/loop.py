@@ -73,6 +73,7 @@ class Iteration:
         self.qp_kind = qp_kind
         self.elastic, self.elastic_mu, self.elastic_slack, self.n_elastic = False, 0.0, 0.0, 0
         self.n_rollout = 0
+        self.refreshed = False  # the multipliers were refreshed at this iterate (_refresh_multipliers)
         self.t_eval = self.t_qp = self.t_conv = 0.0
         self.deadline = time.perf_counter() + options.time_limit if options.time_limit > 0 else np.inf
         self._start(guess)
@@ -111,6 +112,8 @@ class Iteration:
                 return
             step = self._step_length(sol, Ps)
             if step is None:
+                if self._refresh_multipliers(sol, Ps):
+                    continue
                 return
             self._take_step(*step, Ps)
             if self.rti:
@@ -294,8 +297,27 @@ class Iteration:
             return None
         return alpha, sol
 
+    def _refresh_multipliers(self, sol: QPSolution, Ps: np.ndarray | None) -> bool:
+        """After a failed line search, once per iterate: the QP's multipliers replace the iterate's, w stays, and
+        the subproblem is built again with their Hessian. True where that is done.
+
+        LO stage 2 from the J_1-optimum: a first full step that leaves J_1 ≤ δ inactive takes ν to ~0, and the
+        next Hessian without ν ∇²J_1 steps along J_1's curvature, where no step length reduces the violation
+        (measured on authors-lo: |d| 3.2 with J_1 rising as ½α²·169 against a linear decrease of 3.5e-5·α; its
+        QP's ν = 5.6e4, IPOPT's 6.7e4). Not after an elastic or a nearly degenerate QP (MULTIPLIER_LIMIT).
+        """
+        if self.status != "line_search_failed" or self.refreshed or sol.loose_rows is not None or self._degenerate(sol):
+            return False
+        self.refreshed = True
+        self.lam = self._multipliers_of(sol, Ps)
+        self.lam_b = self._bound_multipliers_of(sol)
+        self.nu = np.maximum(sol.nu, 0.0)
+        self.status, self.success = "max_iter", False
+        return True
+
     def _take_step(self, alpha: float, sol: QPSolution, Ps: np.ndarray | None) -> None:
         model = self.data.model
+        self.refreshed = False
         y = self._multipliers_of(sol, Ps)
         w = np.clip(self.w + alpha * sol.d, model.lbw, model.ubw)
         w[: model.nx] = self.data.x0  # d_z0 = 0 up to the QP's rounding: keep z_0 = x̂ exact

@@ -101,6 +101,13 @@ class SQPSolver:
         # Near a solution the cone hands over to the linearised bound (exact Hessian, fast local convergence).
         qp_local = self._qp(ocp, model, False, len(bounded)) if cones and self.exact else qp
         build_s = time.perf_counter() - t0  # first call only: compilation and QP setup
+        # Each solve sets its QP solvers up on its first subproblem and updates them in place after: its answer
+        # does not depend on the solves before it. Clarabel keeps the equilibration of the data it was built
+        # with; built at an earlier step, it gave "Solved" steps the line search cut to α ≈ 5e-10 at every
+        # iteration, to max_iter (paper-lo step 185 and authors-lo step 83, LO stage 2 at ν ≈ 3e4–5e5; built
+        # afresh: converged in 3 and 5 iterations).
+        qp.reset()
+        qp_local.reset()
         if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(P)) and np.all(np.isfinite(delta))
                 and np.all(np.isfinite(guess.Z)) and np.all(np.isfinite(guess.U))):
             return SolveResult.failure(self.name, ocp, guess, "invalid_input: non-finite x0, P, bound or guess",

@@ -16,7 +16,8 @@ first (a dense QP in the input steps, PIQP's dense interface or Clarabel).
 
 An adapter keeps state between solves (Clarabel keeps the equilibration of its first data,
 cvxpy's OSQP warm-starts), so its answers depend on what it solved before: a backend
-keeps its own adapters.
+keeps its own adapters and resets the native ones at the start of each SQP solve (``reset``;
+cvxpy's state is cvxpy's own).
 """
 
 from __future__ import annotations

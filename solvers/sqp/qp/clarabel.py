@@ -129,6 +129,11 @@ class ClarabelQP:
             status = str(r.status)
         return r, status
 
+    def reset(self) -> None:
+        """Forget the solvers built so far (their equilibration): the next solve builds afresh."""
+        self._solver = self._robust = None
+        self._solved_once = False
+
     def solve(self, data: QPData) -> QPSolution:
         s, clock = self.s, Timer()
         P, q, A, b = self._values(data)

@@ -42,6 +42,12 @@ class _Fallback:
     authors-lo-section5 LO stage 1, which the sparse solve takes).
     """
 
+    def reset(self) -> None:
+        """Forget the solver set up so far (the sparse retry's too): the next solve sets it up afresh."""
+        self._solver = None
+        if self._sparse is not None:
+            self._sparse.reset()
+
     def _sparse_retry(self, data: QPData, sol: QPSolution) -> QPSolution:
         if sol.success or "INFEASIBLE" in sol.status.upper():
             return sol
@@ -191,6 +197,11 @@ class CondensedClarabelQP(_Fallback):
             bparts.append(c["lin_h"])
         # H is exactly symmetric (condensing.py): its column-major entries, read without a copy, are its row-major ones.
         return c["H"].ravel(order="F")[self._pidx], c["q"], np.concatenate(parts)[self._A.perm], np.concatenate(bparts)
+
+    def reset(self) -> None:
+        super().reset()
+        self._robust = None
+        self._solved_once = False
 
     _run = ClarabelQP._run
     _solve_values = ClarabelQP._solve_values

@@ -107,6 +107,9 @@ class CvxpyQP:
         for i, (g, h, _) in enumerate(self.lin):
             g.value, h.value = data.lin_g[i], data.lin_h[i]
 
+    def reset(self) -> None:
+        """Nothing: the cvxpy problem is built once, and what the solver keeps between calls is cvxpy's."""
+
     def solve(self, data: QPData) -> QPSolution:
         s, clock = self.s, Timer()
         self._set_parameters(data)

@@ -79,6 +79,10 @@ class PiqpQP:
             kw = {"G": self._G, "h_u": data.lin_h}
         self._solver.update(P=self._Pm, c=data.q, A=self._Am, b=data.b, x_l=data.lb, x_u=data.ub, **kw)
 
+    def reset(self) -> None:
+        """Forget the solver set up so far: the next solve sets it up afresh."""
+        self._solver = None
+
     def solve(self, data: QPData) -> QPSolution:
         s, clock = self.s, Timer()
         Pv = np.concatenate([data.H.ravel(), data.HN.ravel()])[self._pidx]
