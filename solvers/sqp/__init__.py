@@ -17,17 +17,19 @@ subproblem of solvers/sqp/qp with
   J_j; with Clarabel) or linearised, J_j + ∇J_jᵀ d ≤ δ (PIQP, OSQP; and with the exact Hessian
   after the cone phase, once the KKT residual is below cone_switch, for fast local convergence).
 
-Globalisation: the filter line search of Wächter and Biegler (2006) with one second-order
-correction (option: a non-monotone ℓ1-merit line search). A subproblem without a feasible point
-(a terminal set out of the linearised reach, a linearised J_j ≤ δ_j the model cannot meet, or one
-the QP solver could not solve) is replaced by its elastic form (Sℓ1QP, solvers/sqp/qp/elastic.py:
-ℓ1-penalised slacks on the dynamics rows and the objective bounds) until its slacks vanish; an
-elastic step moves the iterate only (its multipliers are the penalty's), as does a step whose multipliers
-exceed loop.MULTIPLIER_LIMIT times the elastic penalty (a nearly degenerate linearisation). Termination on the KKT residual,
-scaled like IPOPT's (tol, default 1e-8). Mode "rti": one Gauss-Newton QP from the guess (the
-shifted previous solution), full step (the elastic QP's where the QP has no feasible point); a step that leaves dynamics defects above loop.RTI_MAX_DEFECT
-keeps its inputs and takes its states from their rollout (stat ``rti_rollouts``), which stops RTI's
-divergence from starts far off the path.
+Globalisation: the filter line search of Wächter and Biegler (2006) with one second-order correction
+(option: a non-monotone ℓ1-merit line search). A subproblem without a feasible point (a terminal set out
+of the linearised reach, a linearised J_j ≤ δ_j the model cannot meet, or one the QP solver could not
+solve) is replaced by its elastic form (Sℓ1QP, solvers/sqp/qp/elastic.py: ℓ1-penalised slacks on the
+dynamics rows and the objective bounds) until its slacks vanish; an elastic step moves the iterate only
+(its multipliers are the penalty's), as does a step whose multipliers exceed loop.MULTIPLIER_LIMIT times
+the elastic penalty (a nearly degenerate linearisation); after a failed line search the QP's multipliers
+rebuild the subproblem once at the same iterate, and each solve sets its QP solvers up afresh.
+Termination on the KKT residual, scaled like IPOPT's (tol, default 1e-8). Mode "rti": one Gauss-Newton QP
+from the guess (the shifted previous solution), full step (the elastic QP's where the QP has no feasible
+point); a step that leaves dynamics defects above loop.RTI_MAX_DEFECT keeps its inputs and takes its
+states from their rollout (stat ``rti_rollouts``), which stops RTI's divergence from starts far off the
+path.
 
 The subproblem is solved as it is (sparse) or condensed onto the input steps (qp_form; dense, N·nu
 variables, solvers/sqp/qp/condensed.py; the condensing and the expansion of its solution are two compiled
