@@ -297,9 +297,9 @@ def test_terminal_set_closed_loop_converges_where_the_reduced_hessian_is_nearly_
 
 
 def test_multipliers_of_a_nearly_degenerate_qp_stay_out_of_the_hessian():
-    """authors-lo-section5's cold LO stage 1: the third QP's multipliers reach 5e11 (a terminal set beside active
-    bounds); taken into the Hessian, its diagonal went to 1e22 and every later QP to PIQP's iteration limit
-    (qp_failed after 7 iterations). Above loop.MULTIPLIER_LIMIT times the elastic penalty the step moves w alone."""
+    """authors-lo-section5's cold LO stage 1: the third iteration's QP has multipliers of 5e11 (a terminal set
+    beside active bounds); taken into the Hessian, its diagonal went to 1e22 and every later QP to PIQP's
+    iteration limit (qp_failed after 7 iterations). Above loop.MULTIPLIER_LIMIT times the elastic penalty the step moves w alone."""
     from solvers.sqp import loop
 
     pb, z0, P, cold, refs = robust_reference("builtin:authors-lo-section5")

@@ -42,9 +42,9 @@ RTI_MAX_DEFECT = 1.0
 # A QP whose multipliers exceed this many times the elastic penalty μ has a nearly degenerate linearisation: its
 # step is taken, its multipliers are not, as for an elastic step. Taken into the next Hessian they wreck it
 # (measured: authors-lo-section5's cold LO stage 1, a terminal set beside active bounds: |λ| 5e11 after the
-# third QP, then the Hessian's diagonal at 1e22 and every QP at PIQP's iteration limit). Solving such QPs in
-# their elastic form instead cost offset:waypoints' LO stage 2 IPOPT's minimum (4.5e-2 above it, where its
-# plain QPs with |λ| 1e11 reach it).
+# third iteration's QP, then the Hessian's diagonal at 1e22 and every QP at PIQP's iteration limit). Solving
+# such QPs in their elastic form instead cost offset:waypoints' LO stage 2 IPOPT's minimum (4.5e-2 above it,
+# where its plain QPs with |λ| 1e11 reach it).
 MULTIPLIER_LIMIT = 1e3
 
 
