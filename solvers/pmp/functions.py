@@ -46,7 +46,7 @@ class Theta:
         self.mu = np.zeros((len(x0), P.shape[1] - 1))
         self.rho_x = 1.0
         self.relax = 0.0
-        self.kkt = True  # the KKT step on the state equalities (Functions.kkt_step); pmp-cgmres's Newton solves: False
+        self.kkt = True  # the KKT step on the state equalities (Functions.kkt_active): pmp-newton's warm starts
         self.deadline = np.inf  # perf_counter time past which Newton stops with "timeout" (option time_limit)
 
     def args(self, gamma: float) -> list:
@@ -212,14 +212,10 @@ class Functions(InputBounds):
             self._bounded_gradients = Compiled("pmp_bounded_gradients", ins,
                                                [ca.jacobian(J[list(bounded)], ca.vec(U))])
         # The state equalities (the terminal set): their Jacobian G_x = ∂g/∂U, whose columns H⁻¹G_xᵀ are the
-        # Riccati's further right-hand sides (the multiplier step of newton_step). Rows in the order of
+        # Riccati's further right-hand sides (the multiplier step of kkt_step). Rows in the order of
         # self.equality_index, (stage k − 1, component j) pairs of states.eq.
         self.equality_index = np.nonzero(self.states.eq)
         n_eq = len(self.equality_index[0])
-        # The KKT step on the equalities (kkt_step), beside objective bounds too (LO stage 2, whose active bounds are
-        # further rows of the KKT system): with μ fixed per inner solve there, paper-lo-terminal's stage 2 failed on 42
-        # of 100 steps (ν ~ 1e6 … 1e7 on J1 ≤ J1* + ε, ε ~ 1e-5, the terminal multipliers as large, ρ_x grown to 1e14).
-        self.kkt = n_eq > 0
         if n_eq:
             g = ca.vertcat(*[Z[r + 1][j] for r, j in zip(*self.equality_index)])
             self._equality_jacobian = Compiled("pmp_equality_jacobian", ins, [ca.jacobian(g, ca.vec(U))])
@@ -278,6 +274,18 @@ class Functions(InputBounds):
         """(d (nu, N), exact Hessian used, feedback for ``trial``): kkt_step less its multiplier step."""
         return self.kkt_step(U, th, gamma, F, Z, Lam, J)[:3]
 
+    def kkt_active(self, th: Theta) -> bool:
+        """Whether the Newton step is the KKT step in (U, μ): state equalities, theta.kkt, the state barrier exact.
+
+        Beside objective bounds too (LO stage 2, whose active bounds are further rows of the KKT system): with μ
+        fixed per inner solve there, paper-lo-terminal's stage 2 failed on 42 of 100 steps (ν ~ 1e6 … 1e7 on
+        J1 ≤ J1* + ε, ε ~ 1e-5, the terminal multipliers as large, ρ_x grown to 1e14). Not while the state
+        barrier is relaxed: the equalities met exactly kept the relaxed problem's solution outside the bounds
+        (authors-lo-section5's cold start: ṡ = −0.25 … −0.09 at δ = 1e-2 … 1e-4, μ growing to 1e4); the AL
+        alone (μ fixed in the solve) lets the iterates inside first.
+        """
+        return self.states.equalities and th.kkt and th.relax == 0
+
     def kkt_step(self, U: np.ndarray, th: Theta, gamma: float, F: np.ndarray, Z: np.ndarray, Lam: np.ndarray,
                  J: np.ndarray) -> tuple[np.ndarray, bool, tuple, tuple | None]:
         """(d (nu, N), exact Hessian used, feedback for ``trial``, multiplier step): the Riccati Newton step
@@ -304,11 +312,8 @@ class Functions(InputBounds):
         c_eff, active = self._effective(th, J)
         n_b = len(self.bounded)
         rows, cols = self.equality_index
-        m = 1 + n_b + (len(rows) if self.kkt else 0)
-        # Not while the state barrier is relaxed: the equalities met exactly kept the relaxed problem's solution
-        # outside the bounds (authors-lo-section5's cold start: ṡ = −0.25 … −0.09 at δ = 1e-2 … 1e-4, μ growing
-        # to 1e4); the AL alone (μ fixed in the solve) lets the iterates inside first, as before.
-        n_eq = len(rows) if self.kkt and th.kkt and th.relax == 0 else 0
+        m = 1 + n_b + len(rows)
+        n_eq = len(rows) if self.kkt_active(th) else 0
         R = np.zeros((nu, N, m))
         R[:, :, 0] = F
         G = self._active_gradients(U, th, J)
@@ -319,11 +324,7 @@ class Functions(InputBounds):
             R[:, :, 1 + n_b:] = Gx.reshape(n_eq, N, nu).transpose(2, 1, 0)
             # The Hessian of the Lagrangian at the multipliers μ (its costates with μ on the equalities, not the
             # AL's μ + ρ_x g: with ρ_x = 1e6, g = 1e-4 shifts them by 1e2), plus the penalty's ρ_x G_xᵀG_x.
-            rho_x, th.rho_x = th.rho_x, 0.0
-            try:
-                Lam = self._residual(U, *th.args(gamma))[3]
-            finally:
-                th.rho_x = rho_x
+            Lam = self._residual(U, *th.args(gamma)[:8], 0.0, th.relax)[3]
         curvature = self.barrier_derivatives(U, gamma)[1]
         out = self._steps.flat(Z, U, Lam, th.P, c_eff, curvature, self.state_curvature(th, Z, gamma),
                                R.reshape(nu, N * m))
@@ -351,7 +352,7 @@ class Functions(InputBounds):
                 XZ = np.hstack([XZ, YZ]) - YZ @ coef_x
         step_mu = None
         if n_eq:
-            g = Z[cols, rows + 1] - self.states.lb[rows, cols]
+            g = self.states.residual(Z)[rows, cols]
             A, c = Gx, g
             if G is not None:  # the active objective bounds J_j = δ_j as further rows of the KKT system
                 A = np.vstack([Gx, G])

@@ -11,7 +11,7 @@ the linearised response grows along the horizon, which the feedback removes. Fro
 start the barrier weight decreases geometrically, ``gamma_init``, ``gamma_init``·``gamma_factor``,
 … down to γ; a warm start solves at γ directly. Converged: |H_ω| ≤ ``tol``·max(1, ‖∇f‖∞)
 (scaled with the level) plus the barrier term's rounding error, or a Newton step below
-STEP_TOL relative, or a predicted decrease of Φ below 1e3·eps·|Φ|.
+STEP_TOL relative, or a predicted decrease of Φ below 1e3·eps times Φ's magnitude (_magnitude).
 
 State bounds (solvers.pmp.states): a trial whose rollout leaves their interior is rejected by the
 line search (Functions.merit), which backtracks. A start whose rollout is not strictly inside is
@@ -20,7 +20,7 @@ is inactive drops it (the relaxed and exact Φ coincide there), and a solve only
 a relaxed solution δ is dropped if it is strictly inside, else divided by 10, and below MIN_RELAX the
 solve fails ("states outside their bounds").
 
-State equalities with theta.kkt (pmp-newton's warm starts, no objective bounds, barrier exact): the step is the
+State equalities with theta.kkt (pmp-newton's warm starts, barrier exact: Functions.kkt_active): the step is the
 KKT step in (U, μ) (Functions.kkt_step); μ takes the primal step's share of Δμ, converged needs ‖g‖∞ ≤ ``al_tol``
 too, and a step whose change of Φ is below Φ's precision is still taken in full where it reduces ‖g‖∞.
 """
@@ -80,8 +80,9 @@ def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: 
         if not (np.all(np.isfinite(F)) and np.isfinite(Phi) and np.all(np.isfinite(Z)) and np.all(np.isfinite(Lam))):
             return U, "non-finite evaluation", it, False
         # with state equalities, exact (not relaxed): the KKT step's, stationary and feasible
-        kkt = fun.kkt and theta.kkt and theta.relax == 0
-        feasible = not kkt or fun.states.violation(Z) <= o.al_tol
+        kkt = fun.kkt_active(theta)
+        violation = fun.states.violation(Z) if kkt else 0.0
+        feasible = violation <= o.al_tol
         if np.all(np.abs(F) <= tol + fun.rounding(U, gamma)) and feasible:
             if theta.relax == 0 or not _tighten(fun, Z, theta):
                 return _solved(U, theta, it)
@@ -103,8 +104,8 @@ def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: 
         # u − lb ≈ γ/λ loses digits): the iteration also ends when the Newton step is
         # negligible or the decrease it predicts is below the precision of Φ.
         negligible = np.max(np.abs(d)) <= STEP_TOL * max(1.0, float(np.max(np.abs(U))))
-        if negligible or -slope <= 1e3 * EPS * _magnitude(fun, theta, Phi, Z):
-            violation = fun.states.violation(Z)
+        magnitude = _magnitude(fun, theta, Phi, Z)
+        if negligible or -slope <= 1e3 * EPS * magnitude:
             if kkt and not negligible and violation > o.al_tol:
                 # The state equalities still off, by a step whose change of Φ is below Φ's precision: the KKT
                 # step is a Newton step on g = 0 there, taken in full (to the bounds) where it reduces ‖g‖∞.
@@ -119,7 +120,7 @@ def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: 
             F, Phi, Z, Lam, J = fun.residual(U, theta, gamma)
             continue
         step, trial, evaluated = _backtrack(fun, U, d, feedback, theta, gamma, Phi, slope)
-        if step < MIN_STEP or Phi - evaluated[1] <= 10 * EPS * _magnitude(fun, theta, Phi, Z):
+        if step < MIN_STEP or Phi - evaluated[1] <= 10 * EPS * magnitude:
             # Φ cannot decrease any further in floating point: accept if stationary enough.
             ok = bool(np.all(np.abs(F) <= 1e3 * (tol + fun.rounding(U, gamma)))) and theta.relax == 0
             return U, "converged" if ok else "line search failed", it, ok

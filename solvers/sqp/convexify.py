@@ -14,15 +14,14 @@ from typing import Callable
 import numpy as np
 from scipy.linalg.lapack import dposv as _dposv
 
+from solvers.sqp.kkt import multiplier_weights
 from solvers.sqp.model import Evaluation
 
 
 def curvature_weights(exact: bool, c: np.ndarray, nu: np.ndarray, bounded: tuple,
                       cones: tuple) -> tuple[np.ndarray, np.ndarray]:
     """Weights of the exact (se) and Gauss-Newton (sg) objective curvature in the Hessian blocks."""
-    total = c.copy()
-    for j, v in zip(bounded, nu):
-        total[j] += v
+    total = multiplier_weights(c, bounded, nu)
     if exact:
         return total, np.zeros_like(c)
     sg = total.copy()
@@ -150,13 +149,12 @@ def exact_qp_hessian(ev: Evaluation, b: np.ndarray, q: np.ndarray, nu: np.ndarra
     rhos = [0.0]
     if active is not None and np.any(active):
         rhos = [r * ev.hdiag for r in ACTIVE_RHO]  # ev.hdiag = max(1, |diagonal entries of H_k, H_N|)
-        centre = np.zeros_like(q) if centre is None else centre
+    centre = np.zeros_like(q) if centre is None else centre
     for i, (H0, HN0) in enumerate([] if mirror else candidates):
         for rho in rhos:
             pen = _penalty(active, rho, q)
             if riccati is not None:  # the active bounds' curvature and the recursion in one compiled call
-                out = riccati.convexify(H0, HN0, ev.A, ev.B, b, floor, q, pen,
-                                        np.zeros_like(q) if centre is None else centre)
+                out = riccati.convexify(H0, HN0, ev.A, ev.B, b, floor, q, pen, centre)
                 if out is not None:
                     return (*out, i, pen)
                 continue

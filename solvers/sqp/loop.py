@@ -214,11 +214,16 @@ class Iteration:
                 return elastic, None
         return sol, Ps
 
-    def _degenerate(self, sol: QPSolution) -> bool:
-        """Multipliers above MULTIPLIER_LIMIT times the elastic penalty μ (see there)."""
-        mu = ELASTIC_MU * max(1.0, float(np.max(np.abs(self.q))))
+    def _elastic_penalty(self) -> float:
+        """ELASTIC_MU · max(1, ‖∇f‖∞): the elastic penalty μ at w."""
+        return ELASTIC_MU * max(1.0, float(np.max(np.abs(self.q))))
+
+    def _multipliers_unusable(self, sol: QPSolution) -> bool:
+        """An elastic QP's (the penalty's), or multipliers above MULTIPLIER_LIMIT times the elastic penalty."""
+        if sol.loose_rows is not None:
+            return True
         big = max(np.max(np.abs(sol.y)), np.max(np.abs(sol.lam_b)), np.max(np.abs(sol.nu), initial=0.0))
-        return not big <= MULTIPLIER_LIMIT * mu
+        return not big <= MULTIPLIER_LIMIT * self._elastic_penalty()
 
     def _solve_elastic(self) -> QPSolution | None:
         """The Sℓ1QP (solvers/sqp/qp/elastic.py) at w with mirrored blocks; sets self.elastic, None where it fails.
@@ -227,7 +232,7 @@ class Iteration:
         """
         data = self.data
         qp_data, _, _ = self._assemble(-self.ev.g, mirror=True, linear=True)
-        self.elastic_mu = max(self.elastic_mu, ELASTIC_MU * max(1.0, float(np.max(np.abs(self.q)))))
+        self.elastic_mu = max(self.elastic_mu, self._elastic_penalty())
         s = replace(self.qp_now.s, cone_sizes=(), n_linear=len(data.bounded))
         tol = self.o.qp_tol or max(1e-10, min(1e-9, 0.1 * self.o.tol))
         sol, slack = solve_elastic(self.qp_kind, s, qp_data, self.elastic_mu, self.scale[1], tol,
@@ -306,7 +311,7 @@ class Iteration:
         (measured on authors-lo: |d| 3.2 with J_1 rising as ½α²·169 against a linear decrease of 3.5e-5·α; its
         QP's ν = 5.6e4, IPOPT's 6.7e4). Not after an elastic or a nearly degenerate QP (MULTIPLIER_LIMIT).
         """
-        if self.status != "line_search_failed" or self.refreshed or sol.loose_rows is not None or self._degenerate(sol):
+        if self.status != "line_search_failed" or self.refreshed or self._multipliers_unusable(sol):
             return False
         self.refreshed = True
         self.lam = self._multipliers_of(sol, Ps)
@@ -318,16 +323,16 @@ class Iteration:
     def _take_step(self, alpha: float, sol: QPSolution, Ps: np.ndarray | None) -> None:
         model = self.data.model
         self.refreshed = False
-        y = self._multipliers_of(sol, Ps)
         w = np.clip(self.w + alpha * sol.d, model.lbw, model.ubw)
         w[: model.nx] = self.data.x0  # d_z0 = 0 up to the QP's rounding: keep z_0 = x̂ exact
         self.w, self.alpha = w, alpha
-        if sol.loose_rows is not None or self._degenerate(sol):
+        if self._multipliers_unusable(sol):
             # An elastic step is a restoration step: its multipliers are the penalty's (|y| = μ on the relaxed
             # rows, anywhere in [−μ, μ] on the others), not estimates of the problem's, and used in the next
             # Hessian they wreck it (measured: |λ| 1e7 → 1e16 in four iterations). The iterate moves alone; so it
             # does after a nearly degenerate QP (MULTIPLIER_LIMIT).
             return
+        y = self._multipliers_of(sol, Ps)
         nu = sol.nu
         self.lam = self.lam + alpha * (y - self.lam)
         self.lam_b = self.lam_b + alpha * (self._bound_multipliers_of(sol) - self.lam_b)

@@ -173,18 +173,6 @@ def _rows(sp: ca.Sparsity) -> tuple[int, ...]:
     return tuple(int(i) for i in sp.row())
 
 
-def _jacobian_patterns(ocp: OCP) -> tuple[tuple[int, ...], tuple[int, ...]]:
-    """Structural nonzeros of ∂F/∂z and ∂F/∂u (row-major flat indices): exact zeros of every A_k, B_k."""
-    z, u = ca.SX.sym("z", ocp.nx), ca.SX.sym("u", ocp.nu)
-    F = ocp.dynamics(z, u)
-
-    def flat(sp: ca.Sparsity) -> tuple[int, ...]:
-        rows, cols = sp.get_triplet()
-        return tuple(sorted(int(i) * sp.size2() + int(j) for i, j in zip(rows, cols)))
-
-    return flat(ca.jacobian(F, z).sparsity()), flat(ca.jacobian(F, u).sparsity())
-
-
 @dataclass(frozen=True)
 class SolveData:
     """What one solve is about: the model, x̂, P (N+1, np), weights c, bounded objectives j and their δ_j."""
@@ -216,7 +204,8 @@ class Model:
         self._first = _horizon(ocp, "sqp_first", stage_first, term_first, self.lbw, self.ubw, jit)
         self._trial = _trial_function(ocp, self.lbw, self.ubw, jit)
         self._rollout = _rollout_function(ocp, jit)
-        self.a_pattern, self.b_pattern = _jacobian_patterns(ocp)
+        # Structural nonzeros of ∂F/∂z and ∂F/∂u (row-major flat indices): exact zeros of every A_k, B_k.
+        self.a_pattern, self.b_pattern = _rows(stage_full.sparsity_out(1)), _rows(stage_full.sparsity_out(2))
         # The Gauss-Newton blocks' sparsity is fixed (the exact ones are made dense by the convexification).
         self.h_pattern = None if exact else _rows(stage_full.sparsity_out(5))
         self.hn_pattern = None if exact else tuple(i - (self.no + self.no * nx) for i in _rows(term_full.sparsity_out(0))

@@ -199,9 +199,8 @@ class CondensedClarabelQP(_Fallback):
         return c["H"].ravel(order="F")[self._pidx], c["q"], np.concatenate(parts)[self._A.perm], np.concatenate(bparts)
 
     def reset(self) -> None:
-        super().reset()
-        self._robust = None
-        self._solved_once = False
+        _Fallback.reset(self)
+        ClarabelQP.reset(self)
 
     _run = ClarabelQP._run
     _solve_values = ClarabelQP._solve_values

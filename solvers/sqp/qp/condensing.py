@@ -207,7 +207,6 @@ class Condensing:
         self.rows, self.n_fixed = state_rows(s)
         condense, expand = _functions(s, jit)
         self._condense, self._expand = condense.copy(), expand.copy()
-        self.compiled = condense.compiled
         self._views = self._name(self._condense.flat_buffers())
 
     def _name(self, out: list[np.ndarray]) -> dict:
