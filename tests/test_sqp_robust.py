@@ -330,6 +330,25 @@ def test_lo_stage2_refreshes_its_multipliers_after_a_failed_line_search():
     assert table.success.all(), [(k, s) for k, s in enumerate(table.status) if "failed" in s]
 
 
+@pytest.mark.parametrize("name, horizon, before", [("paper-lo", 20, 18), ("authors-lo", 10, 14)])
+def test_lo_stage2_keeps_its_multiplier_where_the_linearised_bound_says_nothing(name, horizon, before):
+    """LO stage 2 from the stage-1 solution (∇J1 ≈ 0) with the stage-2 multiplier estimate: the first QP's ν is ~1e-8
+    (its linearised bound inactive) and its full step leaves J1 at δ through J1's curvature. Taken, that ν took
+    ν ∇²J1 out of the next Hessian (``before`` iterations, α down to 1e-3; at N = 40 max_iter on 9 of 60 closed-loop
+    steps); kept (loop.BOUND_HOLD), the solve converges with full steps in under half of them."""
+    pb = problem_for(name, horizon=horizon)
+    z0, P, cold = pb.start()
+    ipopt = make_solver("ipopt", TIGHT)
+    first = ipopt.solve(pb.ocp, z0, P, Scalarization((1.0, 0.0)), cold)
+    lo2 = Scalarization((0.0, 1.0), ((0, pb.scenario.lo_delta(float(first.J[0]))),))
+    ref = ipopt.solve(pb.ocp, z0, P, lo2, Guess(first.Z, first.U))
+    solver = make_solver("sqp-piqp")
+    r = solver.solve(pb.ocp, z0, P, lo2, Guess(first.Z, first.U, nu=ref.nu))
+    assert r.success, r.status
+    assert r.iterations <= before // 2, (r.iterations, solver.trace)
+    assert abs(r.objective - ref.objective) <= 1e-8 * abs(ref.objective)
+
+
 @pytest.mark.parametrize("qp", ["clarabel", "piqp"])
 @pytest.mark.parametrize("form", ["condensed", "sparse"])
 def test_a_solve_does_not_depend_on_the_solves_before_it(qp, form):

@@ -23,7 +23,9 @@ of the linearised reach, a linearised J_j ≤ δ_j the model cannot meet, or one
 solve) is replaced by its elastic form (Sℓ1QP, solvers/sqp/qp/elastic.py: ℓ1-penalised slacks on the
 dynamics rows and the objective bounds) until its slacks vanish; an elastic step moves the iterate only
 (its multipliers are the penalty's), as does a step whose multipliers exceed loop.MULTIPLIER_LIMIT times
-the elastic penalty (a nearly degenerate linearisation); after a failed line search the QP's multipliers
+the elastic penalty (a nearly degenerate linearisation); a linearised objective bound that the QP found
+inactive but that binds after the step through its curvature keeps its multiplier (loop.BOUND_HOLD: LO
+stage 2 starts at the J_1-optimum, where ∇J_1 ≈ 0); after a failed line search the QP's multipliers
 rebuild the subproblem once at the same iterate, and each solve sets its QP solvers up afresh.
 Termination on the KKT residual, scaled like IPOPT's (tol, default 1e-8). Mode "rti": one Gauss-Newton QP
 from the guess (the shifted previous solution), full step (the elastic QP's where the QP has no feasible

@@ -59,7 +59,8 @@ class Filter:
 
     def search(self, data: SolveData, w: np.ndarray, sol: QPSolution, ev: Evaluation, q: np.ndarray, scale: tuple,
                correction: Callable[[np.ndarray], QPSolution | None] | None = None) -> tuple:
-        """(α, QP solution) of an acceptable step, or (None, sol); one second-order correction if α = 1 fails."""
+        """(α, QP solution, J at the new iterate) of an acceptable step, or (None, sol, None); one second-order
+        correction if α = 1 fails."""
         s_f, s_b = scale
         bounded, delta = data.bounded, data.delta
         phi, theta = s_f * float(data.c @ ev.J), violation(ev.J, ev.g, bounded, delta, s_b)
@@ -87,15 +88,15 @@ class Filter:
         for i in range(BACKTRACKS):
             f_t, theta_t, g_t, J_t = trial(data, w, d, alpha, s_b)
             if within_bound(J_t) and acceptable(alpha, slope, f_t, theta_t):
-                return alpha, sol
+                return alpha, sol, J_t
             if i == 0 and correction is not None and np.isfinite(theta_t):
                 soc = correction(g_t)
                 if soc is not None:
                     f_c, theta_c, _, J_c = trial(data, w, soc.d, 1.0, s_b)
                     if within_bound(J_c) and acceptable(1.0, slope, f_c, theta_c):
-                        return 1.0, soc
+                        return 1.0, soc, J_c
             alpha *= 0.5
-        return None, sol
+        return None, sol, None
 
     def _acceptable(self, phi: float, theta: float, tol_phi: float, alpha: float, slope: float, phi_t: float,
                     theta_t: float) -> bool:
@@ -115,7 +116,8 @@ class Filter:
 
 def l1_line_search(data: SolveData, w: np.ndarray, d: np.ndarray, ev: Evaluation, q: np.ndarray, mu: float,
                    history: list) -> tuple:
-    """Backtracking on φ = f + μ (‖g‖₁ + Σ max(0, J_j − δ_j)); returns (α, history) or (None, history)."""
+    """Backtracking on φ = f + μ (‖g‖₁ + Σ max(0, J_j − δ_j)); returns (α, history, J at the new iterate) or
+    (None, history, None)."""
     ones = np.ones(len(data.bounded))
     f0, v0 = float(data.c @ ev.J), violation(ev.J, ev.g, data.bounded, data.delta, ones)
     history = (history + [(f0, v0)])[-MEMORY:]
@@ -123,9 +125,9 @@ def l1_line_search(data: SolveData, w: np.ndarray, d: np.ndarray, ev: Evaluation
     slope = float(q @ d) - mu * v0
     alpha = 1.0
     for _ in range(BACKTRACKS):
-        f, v, _, _ = trial(data, w, d, alpha, ones)
+        f, v, _, J = trial(data, w, d, alpha, ones)
         phi = f + mu * v
         if np.isfinite(phi) and phi <= ref + ARMIJO * alpha * min(slope, 0.0):
-            return alpha, history
+            return alpha, history, J
         alpha *= 0.5
-    return None, history
+    return None, history, None
