@@ -4,13 +4,14 @@ The update (the sweeps, the forward-difference products, all k GMRES iterations,
 least-squares solve, the fraction-to-boundary rule and the evaluation at the new inputs) is
 one CasADi function, built in solvers.pmp.cgmres_step from the OCP contract and compiled to C
 with ``jit`` (the library is cached on disk by the function's hash, solvers.compiled). Python
-copies the inputs into its buffers, calls it once and reads the outputs back: a step costs
-k + 2 sweeps and nothing per iteration.
+copies the inputs into its buffers, calls it once and reads the outputs back, the solver's
+checks of the data and of the step among them: a step costs k + 2 sweeps and nothing per
+iteration.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -20,9 +21,8 @@ from solvers.pmp.bounds import FRACTION_TO_BOUNDARY
 from solvers.pmp import cgmres_step
 
 
-@dataclass(frozen=True)
-class Update:
-    """The outcome of one update, at the new inputs U⁺ (U, F, Z, Λ, lam_u as (rows, stages))."""
+class Update(NamedTuple):  # not a frozen dataclass: built on every step, in a tenth of the time
+    """The outcome of one update, at the new inputs U⁺ (U, F, Z, Λ, lam_u as (rows, stages)), and its checks."""
 
     U: np.ndarray  # (nu, N)
     F: np.ndarray  # (nu, N): H_ω (17e) at U
@@ -32,7 +32,12 @@ class Update:
     J: np.ndarray  # (n_obj,)
     gmres_residual: float  # ‖b − F_U ΔU‖ that GMRES reached
     stationarity: float  # ‖F‖∞
-    lam_u: np.ndarray  # (nu, N): γ/(ubu − u) − γ/(u − lbu)
+    lam_u: np.ndarray  # (nu, N): γ/(ubu − u) − γ/(u − lbu), InputBounds.bound_multipliers to the digit
+    data_finite: bool  # x̂, P, c and the guess finite
+    guess_inside: bool  # the guess strictly inside the input bounds (InputBounds.strictly_inside)
+    finite: bool  # F, Φ and Z finite
+    inside: bool  # U strictly inside the input bounds
+    states_inside: bool  # Z strictly inside the state bounds' inequalities (StateBounds.inside)
 
 
 class Continuation:
@@ -52,17 +57,23 @@ class Continuation:
                  rho_x: float = 1.0) -> Update:
         """One update from the shifted guess U (nu, N) with the data (x̂, P (np × N+1), c).
 
-        F_prev: the previous update's residual (any shape, read column-major, i.e. stage by stage);
+        Arrays, read column-major. F_prev: the previous update's residual (any shape: stage by stage);
         D: the model curvature of the preconditioner, the same layout; ζΔt, h as in the options;
         μ (nx × N), ρ_x: the state equalities' multipliers and penalty (solvers.pmp.states), μ = 0 by default.
+        The guess is used as given: where ``guess_inside`` is false, push it inside and call again.
         """
         mu = self._mu0 if mu is None else mu
+        # Flat inputs take Compiled's fast path; the ravels are views where the arrays are column-major (U and P
+        # as the solver passes them, F_prev as returned below).
+        u, P, F_prev, mu = U.ravel(order="F"), P.ravel(order="F"), F_prev.ravel(order="F"), mu.ravel(order="F")
         # in the order of cgmres_step.OUTPUTS
-        u, F, Phi, Z, Lam, J, res, stat, lam_u = self._call.flat(U, x0, P, c, F_prev, D, gamma, zeta_dt, h, mu, rho_x)
+        u, F, Phi, Z, Lam, J, res, stat, lam_u, checks = self._call.flat(
+            u, x0, P, c, F_prev, D, np.array((gamma, zeta_dt, h, rho_x)), mu)
         nu, nx = self._sizes  # the buffers are the function's own: each kept output is copied out of them
-        return Update(u.reshape(nu, -1, order="F").copy(), F.reshape(nu, -1, order="F").copy(), float(Phi[0]),
+        return Update(u.reshape(nu, -1, order="F").copy(), F.copy().reshape(nu, -1, order="F"), float(Phi[0]),
                       Z.reshape(nx, -1, order="F").copy(), Lam.reshape(nx, -1, order="F").copy(), J.copy(),
-                      float(res[0]), float(stat[0]), lam_u.reshape(nu, -1, order="F").copy())
+                      float(res[0]), float(stat[0]), lam_u.reshape(nu, -1, order="F").copy(),
+                      *(checks == 1.0).tolist())  # cgmres_step.CHECKS
 
 
 def krylov_dimension(option: int, n: int) -> int:
@@ -83,6 +94,10 @@ def krylov_dimension(option: int, n: int) -> int:
 
 def continuation(ocp: OCP, krylov_dim: int, jit: bool) -> Continuation:
     """The compiled update of this OCP for the option ``krylov_dim`` (see krylov_dimension), built once per OCP."""
-    # k is kept per option: it needs ocp.nu, a CasADi query (~20 µs) that every step would pay.
-    k = per_ocp(ocp, ("pmp-cgmres-k", krylov_dim), lambda: krylov_dimension(krylov_dim, ocp.N * ocp.nu))
-    return per_ocp(ocp, ("pmp-cgmres-step", k, jit), lambda: Continuation(ocp, k, jit))
+
+    def build() -> Continuation:  # one per k: options that give the same k share it
+        k = krylov_dimension(krylov_dim, ocp.N * ocp.nu)
+        return per_ocp(ocp, ("pmp-cgmres-step", k, jit), lambda: Continuation(ocp, k, jit))
+
+    # Kept per option too: k needs ocp.nu, a CasADi query (~20 µs), and a second lookup would cost ~1 µs, per step.
+    return per_ocp(ocp, ("pmp-cgmres-option", krylov_dim, jit), build)

@@ -1,9 +1,10 @@
 """One C/GMRES continuation update (Ohtsuka) as a single CasADi function, built from the OCP contract.
 
-Inputs (u, x̂, P, c, F_{t−1}, D, γ, ζΔt, h, μ, ρ_x): u = vec U the guess (the previous solution shifted by
+Inputs (u, x̂, P, c, F_{t−1}, D, (γ, ζΔt, h, ρ_x), μ): u = vec U the guess (the previous solution shifted by
 one stage), θ = (x̂, P, c) the current data, F_{t−1} the previous residual, D the kept model
 curvature (a diagonal), γ the barrier weight, ζΔt the continuation gain times the period, h the
-difference step, μ, ρ_x the state equalities' multipliers and penalty. With the stationarity residual (17e)
+difference step, ρ_x, μ the state equalities' penalty and multipliers (the scalars in one vector: one
+input to copy rather than four). With the stationarity residual (17e)
 
     F(u) = F_model(u) − γ ∇(b1 + b2)(u),   F_model = ∇_u (Σ_i c_i J_i + the state bounds' terms) by the
                                            sweeps (17a), (17c), (17d),
@@ -21,8 +22,10 @@ M = D + γ (1/(u − lb)² + 1/(ub − u)²). Arnoldi uses classical Gram-Schmid
 least-squares problem Givens rotations, and the iteration count k is fixed (a breakdown leaves zero
 columns, which change nothing). Each component of Δu is shortened by the fraction-to-boundary rule,
 u⁺ = u + Δu, and the residual, Φ, states, costates, objectives, ‖F‖∞ and the barrier-implied bound
-multipliers are evaluated at u⁺ in the same call. A step is then k + 2 sweeps and O(n k²) vector
-work, n = N·nu, and Python does none of it.
+multipliers are evaluated at u⁺ in the same call, with the checks the solver makes of a step (CHECKS):
+whether its data are finite and its guess strictly inside the input bounds, whether the outputs are
+finite and u⁺ and its states strictly inside their bounds. A step is then k + 2 sweeps and O(n k²)
+vector work, n = N·nu, and Python does none of it.
 """
 
 from __future__ import annotations
@@ -38,7 +41,10 @@ from solvers.pmp.states import StateBounds, state_terms
 TINY = 1e-300  # a norm floor that keeps a breakdown (a zero vector) from dividing by zero
 BIG = 1e300  # the "gap" of an infinite bound in the fraction-to-boundary clip
 
-OUTPUTS = ("u_next", "F", "Phi", "Z", "Lam", "J", "gmres_residual", "stationarity", "lam_u")
+OUTPUTS = ("u_next", "F", "Phi", "Z", "Lam", "J", "gmres_residual", "stationarity", "lam_u", "checks")
+# The entries of the output "checks", each 1 or 0: x̂, P, c and the guess u finite; u strictly inside the input bounds;
+# F, Φ and Z at u⁺ finite; u⁺ strictly inside the input bounds; Z strictly inside the state bounds' inequalities.
+CHECKS = ("data_finite", "guess_inside", "finite", "inside", "states_inside")
 
 
 def _stage_gradient(ocp: OCP) -> ca.Function:
@@ -189,27 +195,72 @@ def gmres_update(F_model: Callable[[ca.MX], ca.MX], u: ca.MX, F_prev: ca.MX, D: 
     return u + du, res
 
 
+def _all(flags: list) -> ca.MX:
+    """1 where every entry of the 0/1 vectors is 1 (none: 1), else 0.
+
+    By their sum, exact for 0/1 entries: mmin's fmin calls (not inlined) cost ~6 µs per update on paper-ws.
+    """
+    flags = [f for f in flags if f.numel() > 0]
+    return sum(ca.sum1(f) for f in flags) == sum(f.numel() for f in flags) if flags else ca.MX(1)
+
+
+def _finite(v: ca.MX) -> ca.MX:
+    """1 per finite entry of v, 0 per ±∞ or NaN (the comparison is false for NaN; no -ffast-math here)."""
+    return ca.fabs(v) <= np.finfo(float).max
+
+
+def _extended(lbu: np.ndarray, ubu: np.ndarray, N: int) -> tuple[np.ndarray, np.ndarray]:
+    """(lb, ub) of vec U with ±∞ for the infinite bounds, as InputBounds keeps them for its numeric checks."""
+    return (np.tile(np.where(np.isfinite(lbu), lbu, -np.inf), N), np.tile(np.where(np.isfinite(ubu), ubu, np.inf), N))
+
+
+def _states_inside(Z: ca.MX, states: StateBounds) -> list:
+    """z_k − lb > 0 and ub − z_k > 0 on the inequalities' finite sides (StateBounds.inside, δ = 0)."""
+    z, nx = ca.vec(Z), states.lb.shape[1]
+
+    def entries(has: np.ndarray) -> tuple[ca.MX, np.ndarray]:  # z_k(j) where has[k − 1, j], and those (k − 1, j)
+        rows, cols = np.nonzero(has)
+        return z[[int(i) for i in (rows + 1) * nx + cols]], (rows, cols)
+
+    out = []
+    if np.any(states.has_lb):
+        z_lb, at = entries(states.has_lb)
+        out.append(z_lb - states.lb[at] > 0)
+    if np.any(states.has_ub):
+        z_ub, at = entries(states.has_ub)
+        out.append(states.ub[at] - z_ub > 0)
+    return out
+
+
 def continuation_update(ocp: OCP, k: int, fraction: float) -> ca.Function:
-    """(u, x̂, P, c, F_prev, D, γ, ζΔt, h, μ, ρ_x) → OUTPUTS at u⁺: the whole C/GMRES(k) update (module docstring).
+    """(u, x̂, P, c, F_prev, D, (γ, ζΔt, h, ρ_x), μ) → OUTPUTS at u⁺: the whole C/GMRES(k) update (module docstring).
 
     ``fraction``: the fraction-to-boundary rule's share of a gap that a component may close.
     """
     N, nu = ocp.N, ocp.nu
     n = nu * N
-    model, full = sweeps(ocp, StateBounds(ocp))
+    states = StateBounds(ocp)
+    model, full = sweeps(ocp, states)
     u = ca.MX.sym("u", n)
     x0, P, c = ca.MX.sym("x0", ocp.nx), ca.MX.sym("P", ocp.np_stage, N + 1), ca.MX.sym("c", len(ocp.objectives))
     F_prev, D = ca.MX.sym("F_prev", n), ca.MX.sym("D", n)
-    gamma, zeta_dt, h = ca.MX.sym("gamma"), ca.MX.sym("zeta_dt"), ca.MX.sym("h")
-    mu, rho = ca.MX.sym("mu", ocp.nx, N), ca.MX.sym("rho_x")
+    scalars = ca.MX.sym("scalars", 4)
+    gamma, zeta_dt, h, rho = (scalars[i] for i in range(4))
+    mu = ca.MX.sym("mu", ocp.nx, N)
     lbu, ubu = np.asarray(ocp.lbu, float), np.asarray(ocp.ubu, float)
     u_new, res = gmres_update(lambda v: model(v, x0, P, c, gamma, mu, rho), u, F_prev, D, gamma, zeta_dt, h, lbu, ubu,
                               k, fraction)
     Fm, Z, Lam, J, Phi_x = full(u_new, x0, P, c, gamma, mu, rho)
     lo, hi, has_lb, has_ub = _gaps(u_new, lbu, ubu)
-    lam_u = gamma * (has_ub / hi - has_lb / lo)  # −γ ∇(b1 + b2) at u⁺, IPOPT's sign for the bound multipliers
-    F = Fm + lam_u
+    F = Fm + gamma * (has_ub / hi - has_lb / lo)  # −γ ∇(b1 + b2) at u⁺
     Phi = ca.dot(c, J) - gamma * ca.sum1(has_lb * ca.log(lo) + has_ub * ca.log(hi)) + Phi_x
-    return ca.Function("cgmres_update", [u, x0, P, c, F_prev, D, gamma, zeta_dt, h, mu, rho],
-                       [u_new, F, Phi, Z, Lam, J, res, ca.norm_inf(F), lam_u],
-                       ["u", "x0", "P", "c", "F_prev", "D", "gamma", "zeta_dt", "h", "mu", "rho_x"], list(OUTPUTS))
+    lb, ub = _extended(lbu, ubu, N)
+    # The bound multipliers as InputBounds.bound_multipliers computes them, to the digit (IPOPT's sign).
+    lam_u = gamma / (ub - u_new) - gamma / (u_new - lb)
+    # in the order of CHECKS; strictly inside as InputBounds.strictly_inside (±∞ and NaN are not)
+    checks = [_all([_finite(ca.vertcat(u, x0, ca.vec(P), c))]), _all([u > lb, u < ub]),
+              _all([_finite(ca.vertcat(Phi, F, ca.vec(Z)))]), _all([u_new > lb, u_new < ub]),
+              _all(_states_inside(Z, states))]
+    return ca.Function("cgmres_update", [u, x0, P, c, F_prev, D, scalars, mu],
+                       [u_new, F, Phi, Z, Lam, J, res, ca.norm_inf(F), lam_u, ca.vertcat(*checks)],
+                       ["u", "x0", "P", "c", "F_prev", "D", "scalars", "mu"], list(OUTPUTS))

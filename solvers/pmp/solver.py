@@ -12,7 +12,7 @@ from problems.errors import ScenarioError
 from problems.ocp import OCP, Guess, Scalarization
 from solvers.compiled import per_ocp
 from solvers.pmp.augmented import augmented_lagrangian
-from solvers.pmp.cgmres import continuation
+from solvers.pmp.cgmres import Update, continuation
 from solvers.pmp.functions import Functions, Theta
 from solvers.pmp.newton import newton, newton_homotopy
 from solvers.result import SolveResult
@@ -63,6 +63,8 @@ class _Outcome:
     D: np.ndarray | None = None  # C/GMRES: the preconditioner's model curvature
     stats: dict[str, float] = field(default_factory=dict)
     scale: float = 1.0  # max(1, ‖∇f‖∞) at the start of the Newton solve that began the continuation (cold)
+    checks: tuple[bool, bool, float] | None = None  # the compiled update's own _checks of this iterate
+    lam_u: np.ndarray | None = None  # the compiled update's bound multipliers at U
 
 
 _SCALE = "scale"  # the memory's key of the drift rule's scale, beside the per-bounded-set (F_{t−1}, D, scale)
@@ -70,6 +72,15 @@ _SCALE = "scale"  # the memory's key of the drift rule's scale, beside the per-b
 
 def _finite(out: _Outcome) -> bool:
     return bool(np.isfinite(out.Phi) and np.isfinite(out.F).all() and np.isfinite(out.Z).all())
+
+
+def _checks(fun: Functions, out: _Outcome) -> tuple[bool, bool, float]:
+    """(finite, inside, ‖F‖∞): F, Φ and Z finite; that and U, Z strictly inside their bounds; NaN where not finite."""
+    if out.checks is not None:
+        return out.checks
+    if not _finite(out):
+        return False, False, float("nan")
+    return True, fun.inside(out.U, out.Z), float(np.abs(out.F).max())
 
 
 class PMPSolver:
@@ -104,8 +115,13 @@ class PMPSolver:
             return SolveResult.failure(self.name, ocp, guess, reason)
         data = [np.asarray(x0, float), np.asarray(P, float), np.asarray(scal.weights, float),
                 np.asarray([d for _, d in scal.bounds], float), np.asarray(guess.U, float)]
-        if not all(np.isfinite(a).all() for a in data):
-            return SolveResult.failure(self.name, ocp, guess, "invalid input: non-finite data")
+        invalid = "invalid input: non-finite data"
+        continuing = self.method == "cgmres" and not bounded
+        memory = self._memory(ocp) if continuing else {}
+        updating = continuing and bounded in memory and guess.lam_dyn is not None
+        # The compiled update checks its own data (x̂, P, c, U; no bounds δ without bounded objectives).
+        if not updating and not all(np.isfinite(a).all() for a in data):
+            return SolveResult.failure(self.name, ocp, guess, invalid)
         fun = self._functions(ocp, bounded)
         theta = Theta(data[0], data[1].T, data[2], data[3])
         # The KKT step on the state equalities in Newton (solvers.pmp.functions.kkt_step): pmp-newton's warm starts
@@ -115,15 +131,15 @@ class PMPSolver:
         theta.kkt = self.method == "newton" and guess.lam_dyn is not None
         if self.options.time_limit > 0:
             theta.deadline = start + self.options.time_limit
-        U = fun.push_inside(data[4].T)
-        continuing = self.method == "cgmres" and not bounded
-        memory = self._memory(ocp) if continuing else {}
         kept = memory.pop(bounded, None)
-        updating = continuing and kept is not None and guess.lam_dyn is not None
         if updating:
             theta.mu, theta.rho_x = kept[3], kept[4]
-            out = self._update(ocp, fun, U, theta, *kept[:3])
+            out, U = self._update(ocp, fun, data[4].T, theta, *kept[:3])
+            if out is None:
+                memory[bounded] = kept  # as if never called, the memory too
+                return SolveResult.failure(self.name, ocp, guess, invalid)
         else:
+            U = fun.push_inside(data[4].T)
             # Newton's own tolerance scale, kept for the continuation's drift rule. A warm restart (after a
             # drift) keeps the scale the continuation began with: at a guess next to the solution the gradient
             # is 2-3 orders smaller (11 … 155 at the restarts of a start 5 m off the sinusoid, against 3.0e4 at
@@ -136,10 +152,9 @@ class PMPSolver:
                 memory[_SCALE] = scale
             out = self._converge(fun, U, theta, guess, continuing)
             out.scale = scale
-        finite = _finite(out)
-        if out.ok and not (finite and fun.inside(out.U, out.Z)):
+        _, inside, stationarity = _checks(fun, out)
+        if out.ok and not inside:
             out.ok, out.status = False, "non-finite or infeasible iterate"
-        stationarity = float(np.abs(out.F).max()) if finite else float("nan")
         if updating:
             drift = stationarity if out.ok else float("inf")
             if drift > CONTINUATION_STATIONARITY * out.scale:
@@ -147,8 +162,7 @@ class PMPSolver:
                 # moves the solution further than one linearised step reaches): Newton at this state,
                 # from the update where it is usable, else from the guess.
                 out = self._correct(fun, out, out.U if out.ok else U, theta, drift)
-                finite = _finite(out)
-                stationarity = float(np.abs(out.F).max()) if finite else float("nan")
+                stationarity = _checks(fun, out)[2]
         if updating and fun.states.equalities:
             # The state equalities' multipliers: one first-order update per step, μ ← μ + ρ_x g (no outer loop)
             theta.mu = theta.mu + theta.rho_x * fun.states.residual(out.Z).T
@@ -159,23 +173,39 @@ class PMPSolver:
             memory[bounded] = (out.F, out.D, out.scale, theta.mu, min(theta.rho_x, self.options.al_rho_states))
         out.stats.update({"stationarity": stationarity,
                           "gamma": self.options.gamma})
-        return self._result(out, fun, theta, scal, time.perf_counter() - start)
+        return self._result(out, fun, theta, time.perf_counter() - start)
 
-    def _update(self, ocp: OCP, fun: Functions, U: np.ndarray, theta: Theta, F_prev: np.ndarray, D: np.ndarray,
-                scale: float) -> _Outcome:
-        """One C/GMRES continuation update from the shifted guess: one compiled call (solvers.pmp.cgmres).
+    def _update(self, ocp: OCP, fun: Functions, guess: np.ndarray, theta: Theta, F_prev: np.ndarray, D: np.ndarray,
+                scale: float) -> tuple[_Outcome | None, np.ndarray]:
+        """(outcome, U_s): one C/GMRES continuation update from the shifted guess, one compiled call
+        (solvers.pmp.cgmres); U_s the guess pushed inside the input bounds (InputBounds.push_inside).
 
-        With state bounds, an update whose rollout leaves their interior is shortened, U_s + α ΔU with
-        α = 1/2, 1/4, … (the states are nonlinear in U: no fraction-to-boundary rule applies); where the
-        guess U_s is itself outside, no α helps and the update is not ok (Newton corrects it).
+        The call checks the data and the guess: (None, guess) where they are not finite; a guess on or
+        beyond an input bound (rare: the shifted guess is an update's, strictly inside) is pushed inside and
+        the update made again from there. With state bounds, an update whose rollout leaves their interior
+        is shortened, U_s + α ΔU with α = 1/2, 1/4, … (the states are nonlinear in U: no fraction-to-boundary
+        rule applies); where U_s is itself outside, no α helps and the update is not ok (Newton corrects it).
         """
         o = self.options
         step = continuation(ocp, o.krylov_dim, o.jit)
-        r = step(U, theta.x0, theta.P, theta.c, F_prev, D, o.gamma, o.zeta_dt, o.fd_step, theta.mu, theta.rho_x)
+
+        def update(U: np.ndarray) -> Update:
+            return step(U, theta.x0, theta.P, theta.c, F_prev, D, o.gamma, o.zeta_dt, o.fd_step, theta.mu, theta.rho_x)
+
+        r = update(guess)
+        if not r.data_finite:
+            return None, guess
+        if r.guess_inside:
+            U = np.array(guess)  # push_inside's copy, without its test: the call made it
+        else:
+            U = fun.push_inside(guess)
+            r = update(U)
         stats = {"gmres_iterations": float(step.krylov_dim), "gmres_residual": r.gmres_residual}
-        out = _Outcome(r.U, r.F, r.Phi, r.Z, r.Lam, r.J, "continuation step", 1, True, D, stats, scale)
-        if fun.states.inside(r.Z):
-            return out
+        checks = (r.finite, r.finite and r.inside and r.states_inside, r.stationarity if r.finite else float("nan"))
+        out = _Outcome(r.U, r.F, r.Phi, r.Z, r.Lam, r.J, "continuation step", 1, True, D, stats, scale, checks,
+                       r.lam_u)
+        if r.states_inside:
+            return out, U
         out.ok = False
         if fun.states.inside(fun.residual(U, theta, o.gamma)[2]):  # the guess is inside: shorten towards it
             alpha = 0.5
@@ -184,9 +214,9 @@ class PMPSolver:
                 F, Phi, Z, Lam, J = fun.residual(trial, theta, o.gamma)
                 if fun.states.inside(Z):
                     return _Outcome(trial, F, Phi, Z, Lam, J, f"continuation step (shortened to {alpha:g}: states)",
-                                    1, True, D, stats, scale)
+                                    1, True, D, stats, scale), U
                 alpha *= 0.5
-        return out
+        return out, U
 
     def _correct(self, fun: Functions, out: _Outcome, U: np.ndarray, theta: Theta, drift: float) -> _Outcome:
         """At most ``corrections`` Newton iterations from U at the current data after an update past the drift bound.
@@ -231,11 +261,12 @@ class PMPSolver:
         F, Phi, Z, Lam, J = fun.residual(U, theta, gamma)
         return _Outcome(U, F, Phi, Z, Lam, J, status, iters, ok, D)
 
-    def _result(self, out: _Outcome, fun: Functions, theta: Theta, scal: Scalarization, elapsed: float) -> SolveResult:
+    def _result(self, out: _Outcome, fun: Functions, theta: Theta, elapsed: float) -> SolveResult:
         J = out.J.ravel()
         return SolveResult(
             solver=self.name, status=out.status, success=out.ok, Z=out.Z.T, U=out.U.T, J=J,
-            objective=float(np.dot(scal.weights, J)), iterations=out.iterations, solve_time_s=elapsed,
-            lam_dyn=-out.Lam.T, lam_u=fun.bound_multipliers(out.U, self.options.gamma).T,
+            objective=float(np.dot(theta.c, J)), iterations=out.iterations, solve_time_s=elapsed,
+            lam_dyn=-out.Lam.T,
+            lam_u=(fun.bound_multipliers(out.U, self.options.gamma) if out.lam_u is None else out.lam_u).T,
             lam_z=fun.states.multipliers(out.Z, self.options.gamma, theta.mu), nu=theta.nu.copy(), stats=out.stats,
         )

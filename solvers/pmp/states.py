@@ -113,6 +113,8 @@ class StateBounds:
 
     def multipliers(self, Z: np.ndarray, gamma: float, mu: np.ndarray) -> np.ndarray:
         """lam_z (N+1, nx) in IPOPT's sign: γ/(ub − z) − γ/(z − lb) on inequalities, μ (nx, N) on equalities."""
+        if not self.any:  # every gap +∞: γ/∞ − γ/∞ = 0 (γ > 0, an option), on every step of such a closed loop
+            return np.zeros((Z.shape[1], Z.shape[0]))
         lo, hi = self._gaps(Z)
         with np.errstate(divide="ignore"):
             lam = gamma / hi - gamma / lo + np.where(self.eq, mu.T, 0.0)
