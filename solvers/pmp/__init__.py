@@ -24,8 +24,9 @@ Methods (``PMPSolver(name, options, method=...)``; backends pmp-newton, pmp-cgmr
 * ``newton``: Newton on the N·nu equations H_ω(U) = 0. The step solves (∇²Φ) d = −H_ω in O(N)
   by a Riccati recursion over the stages (solvers.pmp.riccati: the multiple-shooting KKT
   system linearised along the forward-simulated trajectory, the Hamiltonian's exact stage
-  Hessians; the Gauss-Newton ones where a pivot is not positive definite), one compiled call
-  per iteration (``jit``). The line search follows the curve u_k(α) = ū_k + α k̃_k + K_k (z_k − z̄_k)
+  Hessians; where a pivot is not positive definite, the same with a Marquardt shift relative to
+  each input's own curvature, and the Gauss-Newton ones where that is not either), one compiled
+  call per iteration (a second one where the exact Hessian is indefinite; ``jit``). The line search follows the curve u_k(α) = ū_k + α k̃_k + K_k (z_k − z̄_k)
   along the nonlinear dynamics, K_k the recursion's feedback gains and k̃ chosen so that it
   leaves U along d, shortened by the fraction-to-boundary rule (U stays strictly inside the
   bounds), with Armijo backtracking on Φ. From a cold start (a guess without costates) the

@@ -19,7 +19,7 @@ import numpy as np
 from problems.ocp import OCP
 from solvers.compiled import Compiled
 from solvers.pmp.bounds import InputBounds
-from solvers.pmp.riccati import PIVOT_FLOOR, StageBlocks, hessian_diagonal, riccati_solve
+from solvers.pmp.riccati import PIVOT_FLOOR, SHIFT, StageBlocks, hessian_diagonal, riccati_solve
 from solvers.pmp.states import StateBounds, state_terms
 
 
@@ -141,13 +141,14 @@ def _adjoint(ocp: OCP, Z: list, s: SimpleNamespace, c_eff: ca.SX, states: StateB
     return ca.horzcat(*Hu), ca.horzcat(*lams)
 
 
-def _blocks(ocp: OCP, n_rhs: int) -> tuple[list, list, list]:
-    """(inputs, blocks, steps) of the MX functions of Φ's Hessian by stages.
+def _blocks(ocp: OCP, n_rhs: int) -> tuple[list, list, list, list]:
+    """(inputs, blocks, steps, shifted) of the MX functions of Φ's Hessian by stages.
 
     inputs: Z, U, Λ, P, c_eff, the barrier's curvature Γ (nu × N), the state bounds' curvature C_z (nx × N+1, on
     H_zz,k's and E_zz's diagonals: solvers.pmp.states), right-hand sides R (nu × n_rhs·N);
     blocks: H_zz, H_zu, H_uu + Γ_k, A, B per stage side by side, E_zz (solvers.pmp.riccati.StageBlocks);
-    steps: the Riccati steps D = −(∇²Φ + E)⁻¹ R with their pivot ratio, exact and Gauss-Newton.
+    steps: the Riccati steps D = −(∇²Φ + E)⁻¹ R with their pivot ratio, exact and Gauss-Newton;
+    shifted: the same of the exact Hessian with the Marquardt shift (solvers.pmp.riccati.SHIFT).
     One stage function of the Hamiltonian's second derivatives (and the Gauss-Newton ones) and the
     dynamics Jacobians, mapped over the N stages: its code does not grow with N (a loop when compiled).
     """
@@ -171,7 +172,8 @@ def _blocks(ocp: OCP, n_rhs: int) -> tuple[list, list, list]:
     Ezz, GN = terminal(Z[:, N], P[:, N], c, Cz[:, N])
     exact = riccati_solve(Hzz, Hzu, Huu, A, B, Ezz, R, N, n_rhs)
     gauss_newton = riccati_solve(Gzz, Gzu, Guu, A, B, GN, R, N, n_rhs)
-    return [Z, U, Lam, P, c, C, Cz, R], [Hzz, Hzu, Huu, A, B, Ezz], [*exact, *gauss_newton]
+    shifted = riccati_solve(Hzz, Hzu, Huu, A, B, Ezz, R, N, n_rhs, SHIFT)
+    return [Z, U, Lam, P, c, C, Cz, R], [Hzz, Hzu, Huu, A, B, Ezz], [*exact, *gauss_newton], list(shifted)
 
 
 def _rollout(ocp: OCP) -> tuple[list, list]:
@@ -219,9 +221,12 @@ class Functions(InputBounds):
         if n_eq:
             g = ca.vertcat(*[Z[r + 1][j] for r, j in zip(*self.equality_index)])
             self._equality_jacobian = Compiled("pmp_equality_jacobian", ins, [ca.jacobian(g, ca.vec(U))])
-        ins_b, blocks, steps = _blocks(ocp, 1 + len(bounded) + n_eq)
+        ins_b, blocks, steps, shifted = _blocks(ocp, 1 + len(bounded) + n_eq)
         self._blocks = Compiled("pmp_blocks", ins_b[:7], blocks)
         self._steps = Compiled("pmp_riccati", ins_b, steps, jit=jit)
+        # The shifted step not beside state equalities: there it failed more closed-loop steps (paper-lo-terminal,
+        # 100 steps: pmp-cgmres 15 against 8, pmp-newton 4 as before in 2539 iterations against 2496).
+        self._shifted = None if n_eq else Compiled("pmp_riccati_shifted", ins_b, shifted, jit=jit)
         self._rollout = Compiled("pmp_rollout", *_rollout(ocp), jit=jit)
         self._dense = None  # the dense Jacobian of H_ω, built on first use (newton)
         self._sizes = (N, nx, nu)
@@ -291,8 +296,9 @@ class Functions(InputBounds):
         """(d (nu, N), exact Hessian used, feedback for ``trial``, multiplier step): the Riccati Newton step
         (solvers.pmp.riccati).
 
-        The exact step where the Hessian's pivots are positive definite (to rounding), else the
-        Gauss-Newton step. The augmented Lagrangian's rank-m term ρ Σ_j ∇J_j ∇J_jᵀ (active bounds j: it
+        The exact step where the Hessian's pivots are positive definite (to rounding), else that of the
+        shifted exact Hessian where it is (not beside state equalities), else the Gauss-Newton step.
+        The augmented Lagrangian's rank-m term ρ Σ_j ∇J_j ∇J_jᵀ (active bounds j: it
         couples all stages) by Sherman-Morrison-Woodbury on the same factorisation H: with y = −H⁻¹H_ω and
         the columns of Y = H⁻¹Gᵀ, G the rows ∇J_jᵀ, d = y − Y (I/ρ + G Y)⁻¹ G y.
 
@@ -325,11 +331,15 @@ class Functions(InputBounds):
             # The Hessian of the Lagrangian at the multipliers μ (its costates with μ on the equalities, not the
             # AL's μ + ρ_x g: with ρ_x = 1e6, g = 1e-4 shifts them by 1e2), plus the penalty's ρ_x G_xᵀG_x.
             Lam = self._residual(U, *th.args(gamma)[:8], 0.0, th.relax)[3]
-        curvature = self.barrier_derivatives(U, gamma)[1]
-        out = self._steps.flat(Z, U, Lam, th.P, c_eff, curvature, self.state_curvature(th, Z, gamma),
-                               R.reshape(nu, N * m))
+        args = (Z, U, Lam, th.P, c_eff, self.barrier_derivatives(U, gamma)[1], self.state_curvature(th, Z, gamma),
+                R.reshape(nu, N * m))
+        out = self._steps.flat(*args)
         exact = bool(out[1][0] > -PIVOT_FLOOR)
         D, _, K, DZ = out[:4] if exact else out[4:]
+        if not exact and self._shifted is not None:
+            shifted = self._shifted.flat(*args)
+            if shifted[1][0] > -PIVOT_FLOOR:
+                D, _, K, DZ = shifted
         D = D.reshape(N, m, nu).transpose(2, 0, 1)  # column-major (nu, N·m) -> (nu, N, m)
         DZ = DZ.reshape(N, m, nx).transpose(2, 0, 1)  # δz_{k+1} per right-hand side
         d, dz = D[:, :, 0].copy(), DZ[:, :, 0].copy()

@@ -1,7 +1,7 @@
 """Newton on the stationarity conditions H_ω(U) = 0 (17e), with the barrier homotopy.
 
 The Newton step by the Riccati recursion over the stages (solvers.pmp.riccati: the exact
-Hessian of Φ in O(N), the Gauss-Newton one where that is not positive definite), then an
+Hessian of Φ in O(N), shifted or the Gauss-Newton one where that is not positive definite), then an
 Armijo backtracking line search on Φ along the feedback rollout U(α) (Functions.trial:
 u_k = ū_k + α k̃_k + K_k (z_k(α) − z̄_k), tangent d at α = 0), from the fraction-to-boundary
 step of d (U stays strictly inside the bounds; a trial outside them is shortened). Along

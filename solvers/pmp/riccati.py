@@ -23,17 +23,22 @@ The Q_uu are the pivots of a block factorisation of ∇²Φ, so ∇²Φ is posit
 all are; their Cholesky factors' pivots s_j report it (``ratio`` = min_j s_j / Q_uu,jj over
 the stages, > 0 iff positive definite). The modification where it is not:
 
-* The same recursion on the Gauss-Newton model (2 Σ_i c_i ∂r_iᵀ diag(W_i) ∂r_i in place of
+* A Marquardt shift: the exact recursion on ∇²Φ + SHIFT·diag|diag ∇²Φ| (Q_uu,k + SHIFT·|diag(H_uu,k
+  + B_kᵀ G_{k+1} B_k)|, G as in hessian_diagonal, carried along the same backward sweep), a
+  modification relative to each input's own curvature, which spans 1e-3 … 1e9 (forces at the
+  horizon's end, the path input at its start). Where it too is indefinite:
+* the same recursion on the Gauss-Newton model (2 Σ_i c_i ∂r_iᵀ diag(W_i) ∂r_i in place of
   the Hamiltonian's second derivatives: positive semidefinite, and with the barrier's Γ_k
   positive definite), whose step is a descent direction of Φ. The Newton iteration
-  (solvers.pmp.newton) takes the exact step where ratio > −PIVOT_FLOOR, else this one.
+  (solvers.pmp.newton) takes the first of the three whose ratio > −PIVOT_FLOOR.
 * Every Cholesky pivot is floored, s_j ← max(s_j, PIVOT_FLOOR·|Q_uu,jj|): the exact
   factorisation of Q_uu + E, E ≥ 0 diagonal (a modified Cholesky factorisation), so the
   Gauss-Newton step stays a descent direction where an input has no barrier (no bound)
   and no curvature, and the exact step where a pivot is positive to rounding only.
 
-Both recursions are CasADi functions folded over the stages (``mapaccum``: code of one
-stage, a loop when compiled), one call per Newton iteration with the stage blocks.
+The recursions are CasADi functions folded over the stages (``mapaccum``: code of one
+stage, a loop when compiled): the exact and Gauss-Newton ones one call per Newton iteration
+with the stage blocks, the shifted one a second call where the exact Hessian is indefinite.
 """
 
 from __future__ import annotations
@@ -44,6 +49,13 @@ import casadi as ca
 import numpy as np
 
 PIVOT_FLOOR = 1e-10
+# The Marquardt shift. paper-ws, N = 160: the exact Hessian is indefinite along most of each warm solve
+# (at one iterate 72 negative eigenvalues down to −4.9, mostly yaw torque, its largest 6e11), and the
+# Gauss-Newton steps shrank |H_ω| only ~13 % per iteration (median 26 per warm step, 1 of 100 at
+# max_iter); scaled by diag ∇²Φ its smallest eigenvalue was −3e-7. With 1e-6: median 9, none failed.
+# Larger shifts slowed it (30 closed-loop steps: 514 iterations; 1e-5: 670; 1e-4: 1577, 10 steps failed),
+# a ladder from 1e-8 up too (911: steps of a barely positive definite matrix).
+SHIFT = 1e-6
 TINY = 1e-300
 
 
@@ -86,16 +98,24 @@ def _cholesky_solve(Q: ca.SX, rhs: ca.SX) -> tuple[ca.SX, ca.SX]:
     return ca.horzcat(*cols), ratio
 
 
-def _backward_stage(nx: int, nu: int, m: int) -> ca.Function:
-    """(vec(P, p), H_zz, H_zu, H_uu, A, B, r) → (vec(P, p) one stage earlier, K, k, ratio): one Riccati step."""
-    Pp = ca.SX.sym("Pp", nx * nx + nx * m)
+def _backward_stage(nx: int, nu: int, m: int, shift: float) -> ca.Function:
+    """(vec(P, p[, G]), H_zz, H_zu, H_uu, A, B, r) → (the same one stage earlier, K, k, ratio): one Riccati step.
+
+    With ``shift`` > 0, Q_uu gains shift·|diag(H_uu + BᵀGB)|, G_k = H_zz + AᵀG_{k+1}A carried after P and p.
+    """
+    Pp = ca.SX.sym("Pp", nx * nx * (2 if shift else 1) + nx * m)
     Hzz, Hzu, Huu = ca.SX.sym("Hzz", nx, nx), ca.SX.sym("Hzu", nx, nu), ca.SX.sym("Huu", nu, nu)
     A, B, r = ca.SX.sym("A", nx, nx), ca.SX.sym("B", nx, nu), ca.SX.sym("r", nu, m)
     P = ca.reshape(Pp[:nx * nx], nx, nx)
-    p = ca.reshape(Pp[nx * nx:], nx, m)
+    p = ca.reshape(Pp[nx * nx:nx * nx + nx * m], nx, m)
     BP = ca.mtimes(B.T, P)
     Q = Huu + ca.mtimes(BP, B)
     Q = 0.5 * (Q + Q.T)
+    carried = []
+    if shift:
+        G = ca.reshape(Pp[nx * nx + nx * m:], nx, nx)
+        Q += shift * ca.diag(ca.fabs(ca.diag(Huu + ca.mtimes(B.T, ca.mtimes(G, B)))))
+        carried = [ca.vec(Hzz + ca.mtimes(A.T, ca.mtimes(G, A)))]
     Quz = Hzu.T + ca.mtimes(BP, A)
     X, ratio = _cholesky_solve(Q, ca.horzcat(Quz, r + ca.mtimes(B.T, p)))
     K, kff = -X[:, :nx], -X[:, nx:]
@@ -103,7 +123,7 @@ def _backward_stage(nx: int, nu: int, m: int) -> ca.Function:
     P_new = 0.5 * (P_new + P_new.T)
     p_new = ca.mtimes(A.T, p) + ca.mtimes(Quz.T, kff)
     return ca.Function("pmp_riccati_stage", [Pp, Hzz, Hzu, Huu, A, B, r],
-                       [ca.vertcat(ca.vec(P_new), ca.vec(p_new)), K, kff, ratio], {"cse": True})
+                       [ca.vertcat(ca.vec(P_new), ca.vec(p_new), *carried), K, kff, ratio], {"cse": True})
 
 
 def _forward_stage(nx: int, nu: int, m: int) -> ca.Function:
@@ -118,21 +138,21 @@ def _forward_stage(nx: int, nu: int, m: int) -> ca.Function:
 
 
 def riccati_solve(Hzz: ca.MX, Hzu: ca.MX, Huu: ca.MX, A: ca.MX, B: ca.MX, Ezz: ca.MX, R: ca.MX,
-                  N: int, m: int) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
+                  N: int, m: int, shift: float = 0.0) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX]:
     """(D, ratio, K, DZ): the steps (∇²Φ + E) D = −R, the smallest pivot ratio, the feedback gains and the
-    state steps of the rollout, as MX expressions.
+    state steps of the rollout, as MX expressions; E includes shift·diag|diag ∇²Φ| with ``shift``.
 
     The blocks side by side per stage (H_zz: nx × nx·N, …), R (nu × m·N): stage k's m right-hand sides in
     columns k·m … k·m + m − 1, as D.
     """
     nx, nu = A.shape[0], Huu.shape[0]
-    back = _backward_stage(nx, nu, m).mapaccum("pmp_riccati_backward", N)
+    back = _backward_stage(nx, nu, m, shift).mapaccum("pmp_riccati_backward", N)
     forward = _forward_stage(nx, nu, m).mapaccum("pmp_riccati_rollout", N)
 
     def reverse(M: ca.MX, width: int) -> ca.MX:  # stage blocks in the order N−1 … 0 (one indexing node)
         return M[:, list(np.arange(N * width).reshape(N, width)[::-1].ravel())]
 
-    start = ca.vertcat(ca.vec(Ezz), ca.DM.zeros(nx * m))
+    start = ca.vertcat(ca.vec(Ezz), ca.DM.zeros(nx * m), *([ca.vec(Ezz)] if shift else []))
     _, K, kff, ratio = back(start, reverse(Hzz, nx), reverse(Hzu, nu), reverse(Huu, nu), reverse(A, nx),
                             reverse(B, nu), reverse(R, m))
     K = reverse(K, nx)
