@@ -349,6 +349,17 @@ def test_lo_stage2_keeps_its_multiplier_where_the_linearised_bound_says_nothing(
     assert abs(r.objective - ref.objective) <= 1e-8 * abs(ref.objective)
 
 
+def test_lo_stage2_end_game_at_an_active_bound_takes_full_steps():
+    """line-lo, sqp-clarabel, step 88: at an active J1 ≤ δ with ν ~ 8e4 the QP's steps (|d| ~ 2.5e-8) moved φ by ν times
+    J1's rounding (slopes of +8e-13 against φ's tolerance 4.7e-13) and raised J1 by its curvature; the filter cut them
+    to α ~ 1e-5 and the solve ended at max_iter with KKT 7e-6. The second-order correction of the linearised bound and
+    φ's tolerance for the bound's rounding (globalization.Filter.search) take the full step."""
+    from bench.closed_loop import run_closed_loop
+
+    table = run_closed_loop(problem_for("line-lo"), make_solver("sqp-clarabel"), steps=90).table().iloc[:-1]
+    assert table.success.all(), [(k, s) for k, s in enumerate(table.status) if not table.success[k]]
+
+
 @pytest.mark.parametrize("qp", ["clarabel", "piqp"])
 @pytest.mark.parametrize("form", ["condensed", "sparse"])
 def test_a_solve_does_not_depend_on_the_solves_before_it(qp, form):

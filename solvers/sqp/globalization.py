@@ -1,7 +1,8 @@
 """Globalisation of the SQP: the filter line search, or a non-monotone ℓ1-merit line search.
 
-The filter line search of Wächter and Biegler (2006), with one second-order correction when the
-full step is rejected (infeasible subproblems go to the elastic QP instead of a restoration phase); φ = s_f f is IPOPT's scaled
+The filter line search of Wächter and Biegler (2006), with one second-order correction (of the dynamics
+defects and of the linearised objective bounds) when the full step is rejected (infeasible subproblems go
+to the elastic QP instead of a restoration phase); φ = s_f f is IPOPT's scaled
 objective, θ = ‖g‖₁ + Σ s_b max(0, J_j − δ_j) the constraint violation. The option
 "l1-merit" backtracks on f + μ θ against the worst of the last MEMORY accepted iterates.
 """
@@ -58,7 +59,7 @@ class Filter:
         self.theta_max = self.theta_min = None
 
     def search(self, data: SolveData, w: np.ndarray, sol: QPSolution, ev: Evaluation, q: np.ndarray, scale: tuple,
-               correction: Callable[[np.ndarray], QPSolution | None] | None = None) -> tuple:
+               correction: Callable[[np.ndarray, np.ndarray], QPSolution | None] | None = None) -> tuple:
         """(α, QP solution, J at the new iterate) of an acceptable step, or (None, sol, None); one second-order
         correction if α = 1 fails."""
         s_f, s_b = scale
@@ -67,8 +68,14 @@ class Filter:
         if self.theta_max is None:
             self.theta_max, self.theta_min = THETA_MAX * max(1.0, theta), 1e-4 * max(1.0, theta)
         # Comparisons allow for rounding in φ (IPOPT's relative 10 ε_mach), or steps near the
-        # solution, whose predicted decrease is below rounding, would never pass.
-        tol_phi = 10 * EPS * max(1.0, abs(phi))
+        # solution, whose predicted decrease is below rounding, would never pass. An active objective
+        # bound adds its own: the step that restores J_j's rounding error (~ε max(1, |δ_j|)) moves f by
+        # ν_j times that. Measured at an active J_1 ≤ δ with ν ~ 8e4 (sqp-clarabel, LO stage 2's end
+        # game): θ at 1e-15, slopes of +5e-13 … +1.6e-12 against a tolerance of 4.7e-13, every full step
+        # refused and the filter's entries at θ ~ 1e-15 then cutting steps to α ~ 1e-6, the KKT residual
+        # stuck at 7e-6 … 2.5e-4 until max_iter (paper-lo steps 76 and 176 of 200, authors-lo and line-lo).
+        bound_rounding = s_f * float(np.sum(np.abs(sol.nu) * np.maximum(1.0, np.abs(delta))))
+        tol_phi = 10 * EPS * (max(1.0, abs(phi)) + bound_rounding)
 
         # The objective bounds are held near: a trial may not exceed δ_j by more than max(1, |δ_j|)
         # (or the start's excess). Starting at the J_1-optimum of LO stage 1, where ∇J_1 ≈ 0, the
@@ -90,7 +97,8 @@ class Filter:
             if within_bound(J_t) and acceptable(alpha, slope, f_t, theta_t):
                 return alpha, sol, J_t
             if i == 0 and correction is not None and np.isfinite(theta_t):
-                soc = correction(g_t)
+                # the linearisation's errors at w + d: the defects, and J_j − (J_j + ∇J_jᵀd) on the bounds
+                soc = correction(g_t, J_t[list(bounded)] - ev.J[list(bounded)] - ev.G[list(bounded)] @ d)
                 if soc is not None:
                     f_c, theta_c, _, J_c = trial(data, w, soc.d, 1.0, s_b)
                     if within_bound(J_c) and acceptable(1.0, slope, f_c, theta_c):

@@ -255,9 +255,18 @@ class Iteration:
         self.elastic_slack = slack
         return sol
 
-    def _correction(self, g_trial: np.ndarray) -> QPSolution | None:
-        """Second-order correction: the QP again with the defects at w + d subtracted."""
+    def _correction(self, g_trial: np.ndarray, bound_error: np.ndarray) -> QPSolution | None:
+        """Second-order correction: the QP again with the defects at w + d subtracted, and on the linearised
+        objective bounds their linearisation's error J_j(w + d) − J_j − ∇J_jᵀd (``bound_error``).
+
+        The bounds' part: at an active J_1 ≤ δ with ν ~ 8e4 (sqp-clarabel's local phase, LO stage 2), steps of
+        |d| ~ 2.5e-8 raised J_1 above δ by its curvature (θ from rounding to 10× rounding, φ at rounding), the
+        filter cut them to α ~ 1e-5 … 1e-6 and the KKT residual stayed at 7e-6 … 2.5e-4 to max_iter (line-lo
+        step 88 of 100, paper-lo steps 76 and 176 of 200); with it the full corrected step is taken.
+        """
         qp_data, _, _ = self._assemble(-self.ev.g - g_trial)  # same H, so the same P_k
+        if qp_data.lin_h is not None:  # the cone is J_j's own (Gauss-Newton) model: no linearisation to correct
+            qp_data.lin_h = qp_data.lin_h - bound_error
         sol = self.qp_now.solve(qp_data)
         self.t_qp += sol.time_s
         return sol if sol.success else None
