@@ -330,12 +330,12 @@ def test_lo_stage2_refreshes_its_multipliers_after_a_failed_line_search():
     assert table.success.all(), [(k, s) for k, s in enumerate(table.status) if "failed" in s]
 
 
-@pytest.mark.parametrize("name, horizon, before", [("paper-lo", 20, 18), ("authors-lo", 10, 14)])
+@pytest.mark.parametrize("name, horizon, before", [("paper-lo", 20, 18), ("authors-lo", 10, 13)])
 def test_lo_stage2_keeps_its_multiplier_where_the_linearised_bound_says_nothing(name, horizon, before):
     """LO stage 2 from the stage-1 solution (∇J1 ≈ 0) with the stage-2 multiplier estimate: the first QP's ν is ~1e-8
     (its linearised bound inactive) and its full step leaves J1 at δ through J1's curvature. Taken, that ν took
     ν ∇²J1 out of the next Hessian (``before`` iterations, α down to 1e-3; at N = 40 max_iter on 9 of 60 closed-loop
-    steps); kept (loop.BOUND_HOLD), the solve converges with full steps in under half of them."""
+    steps); kept (loop.BOUND_HOLD), the solve converges with full steps in at most half of them."""
     pb = problem_for(name, horizon=horizon)
     z0, P, cold = pb.start()
     ipopt = make_solver("ipopt", TIGHT)
@@ -349,11 +349,12 @@ def test_lo_stage2_keeps_its_multiplier_where_the_linearised_bound_says_nothing(
     assert abs(r.objective - ref.objective) <= 1e-8 * abs(ref.objective)
 
 
-def test_lo_stage2_end_game_at_an_active_bound_takes_full_steps():
+def test_lo_stage2_end_game_at_an_active_bound_converges():
     """line-lo, sqp-clarabel, step 88: at an active J1 ≤ δ with ν ~ 8e4 the QP's steps (|d| ~ 2.5e-8) moved φ by ν times
     J1's rounding (slopes of +8e-13 against φ's tolerance 4.7e-13) and raised J1 by its curvature; the filter cut them
-    to α ~ 1e-5 and the solve ended at max_iter with KKT 7e-6. The second-order correction of the linearised bound and
-    φ's tolerance for the bound's rounding (globalization.Filter.search) take the full step."""
+    to α ~ 1e-5 and the solve ended at max_iter with KKT 7e-6. The second-order correction of the linearised bound
+    (loop.Iteration._correction) and φ's tolerance for the bound's rounding (globalization.Filter.search) each clear it
+    alone (692 and 694 SQP iterations over the 90 steps, 693 with both)."""
     from bench.closed_loop import run_closed_loop
 
     table = run_closed_loop(problem_for("line-lo"), make_solver("sqp-clarabel"), steps=90).table().iloc[:-1]

@@ -25,8 +25,10 @@ Methods (``PMPSolver(name, options, method=...)``; backends pmp-newton, pmp-cgmr
   by a Riccati recursion over the stages (solvers.pmp.riccati: the multiple-shooting KKT
   system linearised along the forward-simulated trajectory, the Hamiltonian's exact stage
   Hessians; where a pivot is not positive definite, the same with a Marquardt shift relative to
-  each input's own curvature, and the Gauss-Newton ones where that is not either), one compiled
-  call per iteration (a second one where the exact Hessian is indefinite; ``jit``). The line search follows the curve u_k(α) = ū_k + α k̃_k + K_k (z_k − z̄_k)
+  each input's own curvature (not beside state equalities), and the Gauss-Newton ones where that
+  is not either), one compiled call per iteration (a second one where the exact Hessian is
+  indefinite; ``jit``). C/GMRES's first step and its corrections use the same Newton step.
+  The line search follows the curve u_k(α) = ū_k + α k̃_k + K_k (z_k − z̄_k)
   along the nonlinear dynamics, K_k the recursion's feedback gains and k̃ chosen so that it
   leaves U along d, shortened by the fraction-to-boundary rule (U stays strictly inside the
   bounds), with Armijo backtracking on Φ. From a cold start (a guess without costates) the

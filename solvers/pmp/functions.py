@@ -225,8 +225,10 @@ class Functions(InputBounds):
         self._blocks = Compiled("pmp_blocks", ins_b[:7], blocks)
         self._steps = Compiled("pmp_riccati", ins_b, steps, jit=jit)
         # The shifted step not beside state equalities: there it failed more closed-loop steps (paper-lo-terminal,
-        # 100 steps: pmp-cgmres 15 against 8, pmp-newton 4 as before in 2539 iterations against 2496).
-        self._shifted = None if n_eq else Compiled("pmp_riccati_shifted", ins_b, shifted, jit=jit)
+        # 100 steps: pmp-cgmres 15 against 8, pmp-newton 4 as before in 2539 iterations against 2496). Compiled on
+        # first use: most OCPs' Hessians are never indefinite (C/GMRES calls Newton on its first step only).
+        self._shifted_expressions = None if n_eq else (ins_b, shifted, jit)
+        self._shifted: Compiled | None = None
         self._rollout = Compiled("pmp_rollout", *_rollout(ocp), jit=jit)
         self._dense = None  # the dense Jacobian of H_ω, built on first use (newton)
         self._sizes = (N, nx, nu)
@@ -293,8 +295,8 @@ class Functions(InputBounds):
 
     def kkt_step(self, U: np.ndarray, th: Theta, gamma: float, F: np.ndarray, Z: np.ndarray, Lam: np.ndarray,
                  J: np.ndarray) -> tuple[np.ndarray, bool, tuple, tuple | None]:
-        """(d (nu, N), exact Hessian used, feedback for ``trial``, multiplier step): the Riccati Newton step
-        (solvers.pmp.riccati).
+        """(d (nu, N), exact Hessian used (False for the shifted and the Gauss-Newton step alike), feedback for
+        ``trial``, multiplier step): the Riccati Newton step (solvers.pmp.riccati).
 
         The exact step where the Hessian's pivots are positive definite (to rounding), else that of the
         shifted exact Hessian where it is (not beside state equalities), else the Gauss-Newton step.
@@ -336,7 +338,10 @@ class Functions(InputBounds):
         out = self._steps.flat(*args)
         exact = bool(out[1][0] > -PIVOT_FLOOR)
         D, _, K, DZ = out[:4] if exact else out[4:]
-        if not exact and self._shifted is not None:
+        if not exact and self._shifted_expressions is not None:
+            if self._shifted is None:
+                ins_b, shifted, jit = self._shifted_expressions
+                self._shifted = Compiled("pmp_riccati_shifted", ins_b, shifted, jit=jit)
             shifted = self._shifted.flat(*args)
             if shifted[1][0] > -PIVOT_FLOOR:
                 D, _, K, DZ = shifted

@@ -29,8 +29,9 @@ the stages, > 0 iff positive definite). The modification where it is not:
   horizon's end, the path input at its start). Where it too is indefinite:
 * the same recursion on the Gauss-Newton model (2 Σ_i c_i ∂r_iᵀ diag(W_i) ∂r_i in place of
   the Hamiltonian's second derivatives: positive semidefinite, and with the barrier's Γ_k
-  positive definite), whose step is a descent direction of Φ. The Newton iteration
-  (solvers.pmp.newton) takes the first of the three whose ratio > −PIVOT_FLOOR.
+  positive definite), whose step is a descent direction of Φ. Functions.kkt_step takes the exact
+  step where its ratio > −PIVOT_FLOOR, else the shifted one where its ratio is (not beside state
+  equalities, where there is no shifted step), else the Gauss-Newton one.
 * Every Cholesky pivot is floored, s_j ← max(s_j, PIVOT_FLOOR·|Q_uu,jj|): the exact
   factorisation of Q_uu + E, E ≥ 0 diagonal (a modified Cholesky factorisation), so the
   Gauss-Newton step stays a descent direction where an input has no barrier (no bound)

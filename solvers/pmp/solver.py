@@ -63,7 +63,7 @@ class _Outcome:
     D: np.ndarray | None = None  # C/GMRES: the preconditioner's model curvature
     stats: dict[str, float] = field(default_factory=dict)
     scale: float = 1.0  # max(1, ‖∇f‖∞) at the start of the Newton solve that began the continuation (cold)
-    checks: tuple[bool, bool, float] | None = None  # the compiled update's own _checks of this iterate
+    checks: tuple[bool, float] | None = None  # the compiled update's own _checks of this iterate
     lam_u: np.ndarray | None = None  # the compiled update's bound multipliers at U
 
 
@@ -74,13 +74,13 @@ def _finite(out: _Outcome) -> bool:
     return bool(np.isfinite(out.Phi) and np.isfinite(out.F).all() and np.isfinite(out.Z).all())
 
 
-def _checks(fun: Functions, out: _Outcome) -> tuple[bool, bool, float]:
-    """(finite, inside, ‖F‖∞): F, Φ and Z finite; that and U, Z strictly inside their bounds; NaN where not finite."""
+def _checks(fun: Functions, out: _Outcome) -> tuple[bool, float]:
+    """(ok, ‖F‖∞): F, Φ and Z finite and U, Z strictly inside their bounds; ‖F‖∞ NaN where not finite."""
     if out.checks is not None:
         return out.checks
     if not _finite(out):
-        return False, False, float("nan")
-    return True, fun.inside(out.U, out.Z), float(np.abs(out.F).max())
+        return False, float("nan")
+    return fun.inside(out.U, out.Z), float(np.abs(out.F).max())
 
 
 class PMPSolver:
@@ -152,7 +152,7 @@ class PMPSolver:
                 memory[_SCALE] = scale
             out = self._converge(fun, U, theta, guess, continuing)
             out.scale = scale
-        _, inside, stationarity = _checks(fun, out)
+        inside, stationarity = _checks(fun, out)
         if out.ok and not inside:
             out.ok, out.status = False, "non-finite or infeasible iterate"
         if updating:
@@ -162,7 +162,7 @@ class PMPSolver:
                 # moves the solution further than one linearised step reaches): Newton at this state,
                 # from the update where it is usable, else from the guess.
                 out = self._correct(fun, out, out.U if out.ok else U, theta, drift)
-                stationarity = _checks(fun, out)[2]
+                stationarity = _checks(fun, out)[1]
         if updating and fun.states.equalities:
             # The state equalities' multipliers: one first-order update per step, μ ← μ + ρ_x g (no outer loop)
             theta.mu = theta.mu + theta.rho_x * fun.states.residual(out.Z).T
@@ -201,7 +201,7 @@ class PMPSolver:
             U = fun.push_inside(guess)
             r = update(U)
         stats = {"gmres_iterations": float(step.krylov_dim), "gmres_residual": r.gmres_residual}
-        checks = (r.finite, r.finite and r.inside and r.states_inside, r.stationarity if r.finite else float("nan"))
+        checks = (r.finite and r.inside and r.states_inside, r.stationarity if r.finite else float("nan"))
         out = _Outcome(r.U, r.F, r.Phi, r.Z, r.Lam, r.J, "continuation step", 1, True, D, stats, scale, checks,
                        r.lam_u)
         if r.states_inside:

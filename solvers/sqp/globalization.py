@@ -1,7 +1,7 @@
 """Globalisation of the SQP: the filter line search, or a non-monotone ℓ1-merit line search.
 
 The filter line search of Wächter and Biegler (2006), with one second-order correction (of the dynamics
-defects and of the linearised objective bounds) when the full step is rejected (infeasible subproblems go
+defects and, where linearised, of the objective bounds) when the full step is rejected (infeasible subproblems go
 to the elastic QP instead of a restoration phase); φ = s_f f is IPOPT's scaled
 objective, θ = ‖g‖₁ + Σ s_b max(0, J_j − δ_j) the constraint violation. The option
 "l1-merit" backtracks on f + μ θ against the worst of the last MEMORY accepted iterates.
@@ -59,9 +59,9 @@ class Filter:
         self.theta_max = self.theta_min = None
 
     def search(self, data: SolveData, w: np.ndarray, sol: QPSolution, ev: Evaluation, q: np.ndarray, scale: tuple,
-               correction: Callable[[np.ndarray, np.ndarray], QPSolution | None] | None = None) -> tuple:
+               nu: np.ndarray, correction: Callable[[np.ndarray, np.ndarray], QPSolution | None] | None = None) -> tuple:
         """(α, QP solution, J at the new iterate) of an acceptable step, or (None, sol, None); one second-order
-        correction if α = 1 fails."""
+        correction if α = 1 fails. ``nu``: the iterate's objective-bound multipliers."""
         s_f, s_b = scale
         bounded, delta = data.bounded, data.delta
         phi, theta = s_f * float(data.c @ ev.J), violation(ev.J, ev.g, bounded, delta, s_b)
@@ -74,7 +74,9 @@ class Filter:
         # game): θ at 1e-15, slopes of +5e-13 … +1.6e-12 against a tolerance of 4.7e-13, every full step
         # refused and the filter's entries at θ ~ 1e-15 then cutting steps to α ~ 1e-6, the KKT residual
         # stuck at 7e-6 … 2.5e-4 until max_iter (paper-lo steps 76 and 176 of 200, authors-lo and line-lo).
-        bound_rounding = s_f * float(np.sum(np.abs(sol.nu) * np.maximum(1.0, np.abs(delta))))
+        # ν_j is the smaller of the iterate's and the QP's: a nearly degenerate or an elastic QP's (~1e11) is
+        # not taken (loop.MULTIPLIER_LIMIT), and would let φ rise by ~1e-2.
+        bound_rounding = s_f * float(np.sum(np.minimum(np.abs(sol.nu), nu) * np.maximum(1.0, np.abs(delta))))
         tol_phi = 10 * EPS * (max(1.0, abs(phi)) + bound_rounding)
 
         # The objective bounds are held near: a trial may not exceed δ_j by more than max(1, |δ_j|)

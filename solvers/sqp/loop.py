@@ -262,7 +262,10 @@ class Iteration:
         The bounds' part: at an active J_1 ≤ δ with ν ~ 8e4 (sqp-clarabel's local phase, LO stage 2), steps of
         |d| ~ 2.5e-8 raised J_1 above δ by its curvature (θ from rounding to 10× rounding, φ at rounding), the
         filter cut them to α ~ 1e-5 … 1e-6 and the KKT residual stayed at 7e-6 … 2.5e-4 to max_iter (line-lo
-        step 88 of 100, paper-lo steps 76 and 176 of 200); with it the full corrected step is taken.
+        step 88 of 100, paper-lo steps 76 and 176 of 200). This correction, or the filter's tolerance for the
+        bound's rounding (Filter.search), each alone, ends line-lo's step 88 converged; both are kept, as IPOPT's
+        correction covers every constraint. Where ∇J_j ≈ 0 the corrected bound may have no feasible step: that
+        QP fails, and the step is searched without a correction.
         """
         qp_data, _, _ = self._assemble(-self.ev.g - g_trial)  # same H, so the same P_k
         if qp_data.lin_h is not None:  # the cone is J_j's own (Gauss-Newton) model: no linearisation to correct
@@ -304,7 +307,7 @@ class Iteration:
             return None
         t0 = time.perf_counter()
         if self.o.globalization == "filter":
-            alpha, sol, J_new = self.filter.search(self.data, self.w, sol, self.ev, self.q, self.scale,
+            alpha, sol, J_new = self.filter.search(self.data, self.w, sol, self.ev, self.q, self.scale, self.nu,
                                                    None if elastic else self._correction)
         else:
             y = self._multipliers_of(sol, Ps)
@@ -341,7 +344,8 @@ class Iteration:
     def _take_step(self, alpha: float, sol: QPSolution, J_new: np.ndarray | None, Ps: np.ndarray | None) -> None:
         """w ← w + αd inside the bounds, the multipliers moved towards the QP's by α (see the rules below).
 
-        ``J_new``: the objectives at the new iterate (None where unknown: RTI), for the rule BOUND_HOLD.
+        ``J_new``: the objectives at the new iterate, for the rule BOUND_HOLD (None where the step had no line
+        search: RTI, and a rounding-level step).
         """
         model = self.data.model
         self.refreshed = False
@@ -366,8 +370,8 @@ class Iteration:
         """Per bounded objective: whether the step keeps ν_j (BOUND_HOLD) instead of moving it to the QP's.
 
         The QP left the linearised bound inactive (ν_QP below BOUND_HOLD·ν_j), but after the step the slack
-        δ_j − J_j is below |J_j − J_j,lin|, the error of the linearisation the QP saw: the bound binds through its
-        curvature. Measured on paper-lo at N = 40, LO stage 2 from the J_1-optimum with the previous step's
+        δ_j − J_j is below |J_j − (J_j + α∇J_jᵀd)|, the error of the bound's linearisation at w (a corrected
+        step's QP saw it shifted): the bound binds through its curvature. Measured on paper-lo at N = 40, LO stage 2 from the J_1-optimum with the previous step's
         ν ~ 5e4 … 2e6: the first QP's ν_1 was 1e-8 … 4e-6 and its full step left J_1 just above δ (+0.44) or
         just below it (−1.2e-5); with ν_1 ~ 0 the next Hessian had lost ν_1 ∇²J_1, its steps (|d| ~ 260-500)
         were cut to α ~ 1e-3 … 1e-6 with J_1 driven up to the filter's cap, and ν was rebuilt from ~0 over
