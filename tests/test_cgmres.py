@@ -13,31 +13,16 @@ import pytest
 
 from bench.closed_loop import run_closed_loop
 from problems.errors import ScenarioError
-from problems.ocp import OCP, Objective
+from problems.ocp import OCP
 from solvers import make_solver
 from solvers.pmp.bounds import FRACTION_TO_BOUNDARY
 from solvers.pmp.cgmres import Continuation, continuation, krylov_dimension
 from solvers.pmp.cgmres_step import sweeps
-from tests.helpers import problem_for
+from tests.helpers import problem_for, toy_ocp
 
 N = 6
 GAMMA = 1e-3
 
-
-def _toy() -> OCP:
-    z, u, p = ca.SX.sym("z", 2), ca.SX.sym("u", 2), ca.SX.sym("p", 1)
-    nxt = ca.vertcat(z[0] + 0.2 * z[1] + 0.05 * ca.sin(u[1]), z[1] + 0.2 * (u[0] - ca.sin(z[0])) + 0.1 * z[1] * u[1])
-    dynamics = ca.Function("F", [z, u], [nxt])
-    track = Objective("track", ca.Function("r", [z, u, p], [ca.vertcat(z[0] - p[0], z[1])]),
-                      np.column_stack([np.linspace(1.0, 2.0, N), np.full(N, 0.3)]),
-                      ca.Function("rN", [z, p], [ca.vertcat(z[0] - p[0], z[1])]), np.array([5.0, 1.0]))
-    effort = Objective("effort", ca.Function("r", [z, u, p], [ca.vertcat(u, u[0] * z[1])]),
-                       np.column_stack([np.full(N, 0.1), np.linspace(0.2, 0.05, N), np.full(N, 0.01)]),
-                       ca.Function("rN", [z, p], [z[1]]), np.array([0.5]))
-    inf = np.full(2, np.inf)
-    return OCP(N=N, dynamics=dynamics, objectives=(track, effort), lbu=np.array([-1.0, -np.inf]),
-               ubu=np.array([1.0, 0.8]), lbx=-inf, ubx=inf, np_stage=1, state_names=("a", "b"),
-               input_names=("f", "g"))
 
 
 def _barrier_solution(ocp: OCP, x0: np.ndarray, P: np.ndarray, c: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -64,7 +49,7 @@ def toy():
 
     Under "far", inputs drawn at random in the box instead: there the fraction-to-boundary rule clips.
     """
-    ocp = _toy()
+    ocp = toy_ocp(N)
     rng = np.random.default_rng(3)
     x0, P, c = np.array([0.4, -0.2]), np.linspace(0.0, 0.5, N + 1)[None, :], np.array([0.7, 0.3])
     u = _barrier_solution(ocp, x0, P, c, np.zeros(2 * N))
@@ -218,7 +203,7 @@ def test_krylov_dimension_option_and_rule():
     """An explicit Krylov dimension is kept (at most n = N·nu); 0 asks for the rule ⌈n/8⌉ kept in [15, 20]."""
     assert [krylov_dimension(0, n) for n in (12, 40, 136, 160, 320)] == [12, 15, 17, 20, 20]
     assert krylov_dimension(7, 40) == 7 and krylov_dimension(100, 40) == 40
-    ocp = _toy()
+    ocp = toy_ocp(N)
     assert continuation(ocp, 0, False).krylov_dim == 2 * N  # n = 12 < 15
     assert continuation(ocp, 0, False) is continuation(ocp, 2 * N, False)  # the same compiled update, cached
 

@@ -10,37 +10,20 @@ pushed inside first).
 
 from __future__ import annotations
 
-import casadi as ca
 import numpy as np
 import pytest
 
-from problems.ocp import OCP, Guess, Objective, Scalarization
+from problems.ocp import OCP, Guess, Scalarization
 from solvers import make_solver
 from solvers.pmp import cgmres_step
 from solvers.pmp.cgmres import Continuation, Update
 from solvers.pmp.functions import Functions
 from solvers.pmp.states import StateBounds
+from tests.helpers import toy_ocp
 
 N = 6
 GAMMA = 1e-3
 
-
-def _toy(state_bounds: bool) -> OCP:
-    """tests/test_cgmres.py's OCP, with bounds on its second state (and a terminal equality on it) if asked."""
-    z, u, p = ca.SX.sym("z", 2), ca.SX.sym("u", 2), ca.SX.sym("p", 1)
-    nxt = ca.vertcat(z[0] + 0.2 * z[1] + 0.05 * ca.sin(u[1]), z[1] + 0.2 * (u[0] - ca.sin(z[0])) + 0.1 * z[1] * u[1])
-    track = Objective("track", ca.Function("r", [z, u, p], [ca.vertcat(z[0] - p[0], z[1])]),
-                      np.column_stack([np.linspace(1.0, 2.0, N), np.full(N, 0.3)]),
-                      ca.Function("rN", [z, p], [ca.vertcat(z[0] - p[0], z[1])]), np.array([5.0, 1.0]))
-    effort = Objective("effort", ca.Function("r", [z, u, p], [ca.vertcat(u, u[0] * z[1])]),
-                       np.column_stack([np.full(N, 0.1), np.linspace(0.2, 0.05, N), np.full(N, 0.01)]),
-                       ca.Function("rN", [z, p], [z[1]]), np.array([0.5]))
-    inf = np.full(2, np.inf)
-    lbx, ubx = (np.array([-np.inf, -0.4]), np.array([np.inf, 0.6])) if state_bounds else (-inf, inf)
-    terminal = dict(lbx_N=np.array([-np.inf, 0.0]), ubx_N=np.array([np.inf, 0.0])) if state_bounds else {}
-    return OCP(N=N, dynamics=ca.Function("F", [z, u], [nxt]), objectives=(track, effort),
-               lbu=np.array([-1.0, -np.inf]), ubu=np.array([1.0, 0.8]), lbx=lbx, ubx=ubx, np_stage=1,
-               state_names=("a", "b"), input_names=("f", "g"), **terminal)
 
 
 def _data():
@@ -64,7 +47,7 @@ def _guesses() -> dict[str, np.ndarray]:
 
 @pytest.mark.parametrize("state_bounds", [False, True])
 def test_compiled_checks_are_the_numeric_checks(state_bounds):
-    ocp = _toy(state_bounds)
+    ocp = toy_ocp(N, state_bounds)
     fun, update = Functions(ocp, ()), Continuation(ocp, 5, jit=False)
     x0, P, c = _data()
     rng = np.random.default_rng(7)
@@ -92,7 +75,7 @@ def test_compiled_checks_are_the_numeric_checks(state_bounds):
 
 
 def test_state_multipliers_without_state_bounds_are_zero():
-    states = StateBounds(_toy(False))
+    states = StateBounds(toy_ocp(N, False))
     Z = np.random.default_rng(1).normal(size=(2, N + 1))
     lam = states.multipliers(Z, GAMMA, np.ones((2, N)))
     assert lam.shape == (N + 1, 2) and not lam.any()
@@ -117,7 +100,7 @@ def _same(a, b) -> bool:
 
 @pytest.mark.parametrize("bad", ["x0", "P", "weights", "guess nan", "guess inf"])
 def test_non_finite_data_fail_and_leave_the_continuation_as_it_was(bad):
-    ocp = _toy(False)
+    ocp = toy_ocp(N, False)
     x0, P, c = _data()
     a, b = (make_solver("pmp-cgmres", {"jit": False}) for _ in range(2))
     guess, guess_b = _warm(a, ocp), _warm(b, ocp)
@@ -136,7 +119,7 @@ def test_non_finite_data_fail_and_leave_the_continuation_as_it_was(bad):
 
 
 def test_a_guess_on_a_bound_is_pushed_inside_before_the_update():
-    ocp = _toy(False)
+    ocp = toy_ocp(N, False)
     x0, P, c = _data()
     a, b = (make_solver("pmp-cgmres", {"jit": False}) for _ in range(2))
     guess, _ = _warm(a, ocp), _warm(b, ocp)
