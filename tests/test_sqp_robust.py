@@ -361,6 +361,25 @@ def test_lo_stage2_end_game_at_an_active_bound_converges():
     assert table.success.all(), [(k, s) for k, s in enumerate(table.status) if not table.success[k]]
 
 
+def test_cold_lo_stage2_leaves_an_infeasible_cone_for_the_linearised_bound():
+    """paper-lo's solve study, step 20, LO stage 2 from the cold start (J1 − δ ≈ 1.8e5): the cone QP has no feasible
+    point. Elastic on the cone, every iteration, steps cut to α ~ 0.03-0.25, max_iter at KKT ~30 (0 of the study's 9
+    states); with the linearised bound it converges to IPOPT's solution, as with PIQP."""
+    from bench.closed_loop import run_closed_loop
+
+    pb = problem_for("paper-lo")
+    xi, vs = run_closed_loop(pb, make_solver("ipopt"), steps=21).state(20)
+    z0, P = pb.augment(xi, vs), pb.stage_parameters(xi[6])
+    cold = pb.cold_start(z0, P)
+    ipopt = make_solver("ipopt", TIGHT)
+    first = ipopt.solve(pb.ocp, z0, P, Scalarization((1.0, 0.0)), cold)
+    lo2 = Scalarization((0.0, 1.0), ((0, pb.scenario.lo_delta(float(first.J[0]))),))
+    ref = ipopt.solve(pb.ocp, z0, P, lo2, cold)
+    r = make_solver("sqp-clarabel").solve(pb.ocp, z0, P, lo2, cold)
+    assert r.success, r.status
+    assert abs(r.objective - ref.objective) <= 1e-8 * max(1.0, abs(ref.objective))
+
+
 @pytest.mark.parametrize("qp", ["clarabel", "piqp"])
 @pytest.mark.parametrize("form", ["condensed", "sparse"])
 def test_a_solve_does_not_depend_on_the_solves_before_it(qp, form):

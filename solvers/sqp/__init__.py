@@ -15,7 +15,8 @@ subproblem of solvers/sqp/qp with
   or the Gauss-Newton matrix Σ (c_i + ν_i) 2 J_rᵀ W J_r ("gauss-newton", the RTI default);
 * J_j ≤ δ_j either as the second-order cone ‖W^{1/2}(r + J_r d)‖² ≤ δ (the Gauss-Newton model of
   J_j; with Clarabel) or linearised, J_j + ∇J_jᵀ d ≤ δ (PIQP, OSQP; and with the exact Hessian
-  after the cone phase, once the KKT residual is below cone_switch, for fast local convergence).
+  after the cone phase, once the KKT residual is below cone_switch, for fast local convergence, or once
+  a cone QP fails or has no feasible point).
 
 Globalisation: the filter line search of Wächter and Biegler (2006) with one second-order correction
 (option: a non-monotone ℓ1-merit line search). A subproblem without a feasible point (a terminal set out

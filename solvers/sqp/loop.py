@@ -4,7 +4,7 @@ Each iteration evaluates the model at w (one call), tests termination on the sca
 residual (kkt.py), assembles the QP (convexify.py) and solves it, finds the step length
 (globalization.py; full step in RTI) and moves w and the multipliers. With a cone for
 J_j ≤ δ_j and the exact Hessian, the linearised bound takes over once the KKT residual
-is below ``cone_switch`` after a full step, or when the cone QP fails numerically. A subproblem
+is below ``cone_switch`` after a full step, or when the cone QP fails (numerically or infeasible). A subproblem
 that fails (no feasible point, or the solver's numerical failure) is solved in its elastic form
 (solvers/sqp/qp/elastic.py) until the elastic slacks vanish; elastic steps leave the multipliers, and so
 do steps whose multipliers dwarf the elastic penalty (MULTIPLIER_LIMIT). An objective bound that the QP
@@ -203,8 +203,13 @@ class Iteration:
         if self.capture is not None:  # for cross-checks of the QP layer
             self.capture.append((qp.s, qp_data, sol))
         self.t_qp += sol.time_s
-        if not sol.success and self.use_cone and self.exact and not sol.status.endswith("Infeasible"):
-            self.use_cone = False  # the cone subproblem ran into numerical trouble: go on with the linearised bound
+        if not sol.success and self.use_cone and self.exact:
+            # The cone subproblem ran into numerical trouble, or the Gauss-Newton model of J_j ≤ δ_j cannot be met
+            # within the linearised dynamics: go on with the linearised bound, elastic only if that fails too.
+            # A cold LO stage 2 (J_1 − δ ~ 1.8e5 at the start) went elastic on every iteration of the cone instead,
+            # its steps cut to α ~ 0.03-0.25, to max_iter at KKT ~30 (paper-lo's solve study: all 9 states, from
+            # the cold start; linearised: converged in 29-32 iterations, as PIQP).
+            self.use_cone = False
             return None
         if not sol.success and self.exact and Ps is not None:
             # The Riccati-transformed blocks can be badly scaled (a large ν): retry with mirrored blocks. An
