@@ -64,6 +64,7 @@ class Filter:
         correction if α = 1 fails. ``nu``: the iterate's objective-bound multipliers."""
         s_f, s_b = scale
         bounded, delta = data.bounded, data.delta
+        b = list(bounded)
         phi, theta = s_f * float(data.c @ ev.J), violation(ev.J, ev.g, bounded, delta, s_b)
         if self.theta_max is None:
             self.theta_max, self.theta_min = THETA_MAX * max(1.0, theta), 1e-4 * max(1.0, theta)
@@ -76,17 +77,19 @@ class Filter:
         # stuck at 7e-6 … 2.5e-4 until max_iter (paper-lo steps 76 and 176 of 200, authors-lo and line-lo).
         # ν_j is the smaller of the iterate's and the QP's: a nearly degenerate or an elastic QP's (~1e11) is
         # not taken (loop.MULTIPLIER_LIMIT), and would let φ rise by ~1e-2.
-        bound_rounding = s_f * float(np.sum(np.minimum(np.abs(sol.nu), nu) * np.maximum(1.0, np.abs(delta))))
+        bound_rounding = 0.0
+        if b:
+            bound_rounding = s_f * float(np.sum(np.minimum(np.abs(sol.nu), nu) * np.maximum(1.0, np.abs(delta))))
         tol_phi = 10 * EPS * (max(1.0, abs(phi)) + bound_rounding)
 
         # The objective bounds are held near: a trial may not exceed δ_j by more than max(1, |δ_j|)
         # (or the start's excess). Starting at the J_1-optimum of LO stage 1, where ∇J_1 ≈ 0, the
         # linearised bound says nothing, and the filter alone lets J_1 run far above δ.
-        if len(bounded):
-            cap = np.maximum(BOUND_EXCESS * np.maximum(1.0, np.abs(delta)), ev.J[list(bounded)] - delta)
+        if b:
+            cap = np.maximum(BOUND_EXCESS * np.maximum(1.0, np.abs(delta)), ev.J[b] - delta)
 
         def within_bound(J_t: np.ndarray) -> bool:
-            return not len(bounded) or bool(np.all(J_t[list(bounded)] - delta <= cap))
+            return not b or bool(np.all(J_t[b] - delta <= cap))
 
         def acceptable(alpha: float, slope: float, f_t: float, theta_t: float) -> bool:
             return self._acceptable(phi, theta, tol_phi, alpha, slope, s_f * f_t, theta_t)
@@ -100,7 +103,7 @@ class Filter:
                 return alpha, sol, J_t
             if i == 0 and correction is not None and np.isfinite(theta_t):
                 # the linearisation's errors at w + d: the defects, and J_j − (J_j + ∇J_jᵀd) on the bounds
-                soc = correction(g_t, J_t[list(bounded)] - ev.J[list(bounded)] - ev.G[list(bounded)] @ d)
+                soc = correction(g_t, J_t[b] - ev.J[b] - ev.G[b] @ d)
                 if soc is not None:
                     f_c, theta_c, _, J_c = trial(data, w, soc.d, 1.0, s_b)
                     if within_bound(J_c) and acceptable(1.0, slope, f_c, theta_c):
