@@ -18,7 +18,15 @@ additions: they change no trajectory and no cost.
 * **Solver**: ``scipy.optimize.minimize`` (SLSQP by default, or trust-constr) over the inputs at
   the N + 1 time points (python-control's discrete-time shooting also takes an input at t_N,
   which nothing depends on), every derivative by scipy's finite differences (python-control
-  passes none): this is what makes it slow.
+  passes none): this is what makes it slow. The differences take relative steps
+  (``jac="2-point"``: h = √ε·max(1, |u_i|)), not SLSQP's default absolute step √ε. With the
+  absolute step, paper-lo's first 5 closed-loop steps (objectives ~3e4-8e4) ended 4 LO stage 2
+  solves in SLSQP's "Positive directional derivative for linesearch" with J_1 above δ by 3e-4 …
+  5e-3 (the objective within 1.5e-7 of IPOPT's): 4 of 5 steps failed. With relative steps every
+  stage 2 of those steps converges (J_1 − δ ≤ 7e-4, objective within 1.6e-6 of IPOPT's), and
+  2 of the 5 LO stage 1 solves end in that message instead, within 1e-5 of IPOPT's objective:
+  SLSQP's line search at its optimum to finite-difference precision (a restart from there ends
+  the same way at once), reported as the failure scipy calls it.
 * **Warm start**: the guess's inputs (``initial_guess``); python-control has no multipliers to
   start from. **Multipliers**: none (single shooting through scipy gives no dynamics or bound
   multipliers). SLSQP's QP multiplier of J_1 ≤ δ at its last iterate is in the stats
@@ -169,7 +177,10 @@ class ControlOptimalSolver:
         timepts = np.arange(N + 1) * (1.0 if dt is True else float(dt))
 
         trajectory, terminal_constraints = [], []
-        minimize_kwargs: dict = {}
+        # Relative finite-difference steps, h = √ε·max(1, |u|) per input: SLSQP's default is an absolute
+        # step of √ε, which for forces of ~1e2 N is relative 1e-10, so that the rounding of objectives of
+        # ~1e4-1e5 (far from the path) leaves gradient errors of ~1e-3 (see the module docstring).
+        minimize_kwargs: dict = {"jac": "2-point"}
         trajectory.append(opt.input_range_constraint(sys_, f.lbu, f.ubu))
         finite = np.isfinite(f.lbx) | np.isfinite(f.ubx)
         if finite.any():
