@@ -93,7 +93,8 @@ STATS = {
                         "and the active-bound test come from the same compiled call)"),
     "convexify_s": Stat("s", "time making the Hessian blocks convex"),
     "overhead_s": Stat("s", "the rest of the solve: Python between the calls"),
-    "kkt": Stat("-", "KKT residual at the returned iterate, scaled as IPOPT's"),
+    "kkt": Stat("-", "KKT residual at the returned iterate, scaled as IPOPT's (RTI: at the point its step "
+                       "linearised at, the shifted plan)"),
     "build_s": Stat("s", "time building functions and QP patterns (first solve of a problem only)"),
     "convexified_stages": Stat("-", "iterations whose Hessian needed a change to be convex"),
     "elastic_qps": Stat("-", "subproblems solved in their elastic form (no feasible point, or the QP solver failed)"),

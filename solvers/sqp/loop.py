@@ -74,6 +74,7 @@ class Iteration:
         self.history: list[tuple[float, float]] = []
         self.status, self.success, self.it, self.kkt = "max_iter", False, 0, np.inf
         self.ev: Evaluation | None = None
+        self.J: np.ndarray | None = None  # the objectives at the returned iterate where ev was not evaluated there (RTI)
         self.alpha, self.n_modified, self.n_acceptable = 0.0, 0, 0
         self.filter = Filter()
         self.use_cone = bool(cones)
@@ -389,25 +390,27 @@ class Iteration:
         return dropped & (self.data.delta - J_new[b] < np.abs(J_new[b] - linearised))
 
     def _finish_rti(self) -> None:
-        """RTI: the objectives and the KKT residual at the new iterate, without a Hessian.
+        """RTI: the objectives and the dynamics defects at the new iterate, one evaluation without derivatives.
 
         Where the step leaves dynamics defects above RTI_MAX_DEFECT, the iterate's states are replaced
-        by the rollout of its inputs from x̂ (``rti_rollouts``): see RTI_MAX_DEFECT.
+        by the rollout of its inputs from x̂ (``rti_rollouts``): see RTI_MAX_DEFECT. The KKT residual stays the
+        one at the point the step linearised at (the shifted plan), as acados' RTI computes none after its step:
+        the new iterate's would take the derivatives the next step evaluates anyway (measured on paper-ws, CasADi's
+        virtual machine: about a fifth of RTI's time per step).
         """
         data = self.data
         model = data.model
         t0 = time.perf_counter()
-        cw = multiplier_weights(data.c, data.bounded, self.nu)
-        self.ev = model.evaluate(self.w, data.x0, data.P, self.lam, self.se, self.sg, self.lam_b, cw, hessian=False)
-        if not np.max(np.abs(self.ev.g[1:])) <= RTI_MAX_DEFECT:
+        zero = np.zeros(model.n)
+        J, g = model.trial(self.w, zero, 0.0, data.x0, data.P)  # at w itself: w + 0·0, inside its bounds
+        if not np.max(np.abs(g[1:])) <= RTI_MAX_DEFECT:
             Z = model.rollout(data.x0, self.w[model.iu])
             if np.all(np.isfinite(Z)):
                 self.w[model.iz] = Z
                 self.lam = np.zeros_like(self.lam)  # the old ones belong to the discarded states
                 self.n_rollout += 1
-                self.ev = model.evaluate(self.w, data.x0, data.P, self.lam, self.se, self.sg, self.lam_b, cw,
-                                         hessian=False)
+                J, _ = model.trial(self.w, zero, 0.0, data.x0, data.P)
         self.t_eval += time.perf_counter() - t0
-        self.kkt = kkt_residual(data, self.ev, self.nu, self.scale)
-        finite = np.all(np.isfinite(self.w)) and np.all(np.isfinite(self.ev.J))
+        self.J = J
+        finite = np.all(np.isfinite(self.w)) and np.all(np.isfinite(J))
         self.status, self.success = ("rti", True) if finite else ("evaluation_failed: non-finite iterate", False)

@@ -1,11 +1,11 @@
 """The SQP's CasADi model of one OCP and its evaluation, one compiled call per iteration.
 
 Variables w = (z_0, u_0, …, z_N) as in the IPOPT backend. One call gives the defects g, per stage
-A_k = ∂F/∂z, B_k = ∂F/∂u, and J_i, ∇J_i, (with the Hessian) the blocks of
+A_k = ∂F/∂z, B_k = ∂F/∂u, and J_i, ∇J_i, the blocks of
 Σ (c_i + ν_i) ∇²J_i − λᵀ∇²F (exact) or its Gauss-Newton part Σ σ_i 2 J_rᵀ W J_r, for
 each cone-bounded objective W^{1/2} r and W^{1/2} J_r (the Gauss-Newton model of J_j), and the
 KKT residual's terms and the bounds active at w (solvers/sqp/kkt.py). A second call gives what a
-trial point of the line search needs. The model holds dimensions, bounds, the Jacobians' sparsity
+trial point of the line search needs (and RTI's new iterate). The model holds dimensions, bounds, the Jacobians' sparsity
 and compiled functions (the Riccati recursion of the convexification among them,
 solvers/sqp/riccati.py), never the OCP itself: it is cached per OCP (solvers.compiled.per_ocp).
 """
@@ -41,7 +41,7 @@ class Evaluation:
     kkt: np.ndarray | None = None
     active: np.ndarray | None = None
     centre: np.ndarray | None = None
-    finite: bool = True  # J, ∇J and the stage Hessian blocks (where evaluated) all finite
+    finite: bool = True  # J, ∇J and the stage Hessian blocks all finite
     hdiag: float = 1.0  # max(1, |diagonal entries of H_k and H_N|), the scale of the active bounds' curvature
     H: np.ndarray | None = None
     HN: np.ndarray | None = None
@@ -50,8 +50,8 @@ class Evaluation:
     cone_JN: list | None = None
 
 
-def _stage_functions(ocp: OCP, cones: tuple[int, ...], exact: bool) -> tuple[ca.Function, ca.Function]:
-    """(with Hessian, without): outputs F, A, B, J_i, ∇J_i, [H], [W^{1/2} r_j, W^{1/2} J_r,j] of one stage, one each."""
+def _stage_function(ocp: OCP, cones: tuple[int, ...], exact: bool) -> ca.Function:
+    """Outputs F, A, B, J_i, ∇J_i, H, [W^{1/2} r_j, W^{1/2} J_r,j] of one stage, one each."""
     nx, nu, npar, no = ocp.nx, ocp.nu, ocp.np_stage, len(ocp.objectives)
     z, u, p, lam = ca.SX.sym("z", nx), ca.SX.sym("u", nu), ca.SX.sym("p", npar), ca.SX.sym("lam", nx)
     se, sg = ca.SX.sym("se", no), ca.SX.sym("sg", no)
@@ -70,12 +70,11 @@ def _stage_functions(ocp: OCP, cones: tuple[int, ...], exact: bool) -> tuple[ca.
     for j in cones:
         sw = ca.sqrt(wts[j])
         full += [sw * res[j], _flat(ca.diag(sw) @ jac[j])]
-    stage_in = [z, u, p, lam, se, sg, *wts]
-    return ca.Function("stage", stage_in, full), ca.Function("stage1", stage_in, first)
+    return ca.Function("stage", [z, u, p, lam, se, sg, *wts], full)
 
 
-def _terminal_functions(ocp: OCP, cones: tuple[int, ...], exact: bool) -> tuple[ca.Function, ca.Function]:
-    """(with Hessian, without): outputs J_i,N, ∇J_i,N, [H_N], [cone rows] of the terminal stage."""
+def _terminal_function(ocp: OCP, cones: tuple[int, ...], exact: bool) -> ca.Function:
+    """Outputs J_i,N, ∇J_i,N, H_N, [cone rows] of the terminal stage."""
     nx, npar, no = ocp.nx, ocp.np_stage, len(ocp.objectives)
     z, p = ca.SX.sym("z", nx), ca.SX.sym("p", npar)
     se, sg = ca.SX.sym("se", no), ca.SX.sym("sg", no)
@@ -91,8 +90,7 @@ def _terminal_functions(ocp: OCP, cones: tuple[int, ...], exact: bool) -> tuple[
     for j in cones:
         sw = np.sqrt(ocp.objectives[j].terminal_weight)
         fullN += [sw * resN[j], _flat(ca.diag(sw) @ jacN[j])]
-    return (ca.Function("terminal", [z, p, se, sg], [ca.vertcat(*fullN)]),
-            ca.Function("terminal1", [z, p, se, sg], [ca.vertcat(*firstN)]))
+    return ca.Function("terminal", [z, p, se, sg], [ca.vertcat(*fullN)])
 
 
 def _horizon(ocp: OCP, name: str, stage: ca.Function, term: ca.Function, lbw: np.ndarray, ubw: np.ndarray,
@@ -119,21 +117,17 @@ def _horizon(ocp: OCP, name: str, stage: ca.Function, term: ca.Function, lbw: np
     # Σ x·0 over ∇J and the stage Hessian blocks: 0 where all are finite, NaN otherwise (zero is an input, so
     # that the product is not simplified away; a sum of the entries themselves could overflow).
     zero = ca.SX.sym("zero")
-    checked = [ca.vec(G)] + ([columns[4]] if stage.n_out() > 5 else [])
-    probe = sum(ca.sum1(ca.sum2(x * zero)) for x in checked)
+    probe = sum(ca.sum1(ca.sum2(x * zero)) for x in (ca.vec(G), columns[4]))
     # J = Σ_k J_k + J_N summed left to right, as numpy sums the rows of an (N, n_obj) array.
     J = outs[0][3]
     for o in outs[1:]:
         J = J + o[3]
     J = J + T[:no]
     # The scale of the active bounds' curvature (convexify.exact_qp_hessian): max(1, |diagonal entries of H_k, H_N|).
-    if stage.n_out() > 5:
-        nN = no + no * nx
-        diagonal = [ca.fabs(columns[4][i * nv + i, k]) for k in range(N) for i in range(nv)]
-        diagonal += [ca.fabs(T[nN + i * nx + i]) for i in range(nx)]
-        hdiag = ca.fmax(1.0, ca.mmax(ca.vertcat(*diagonal)))
-    else:
-        hdiag = ca.SX(1.0)
+    nN = no + no * nx
+    diagonal = [ca.fabs(columns[4][i * nv + i, k]) for k in range(N) for i in range(nv)]
+    diagonal += [ca.fabs(T[nN + i * nx + i]) for i in range(nx)]
+    hdiag = ca.fmax(1.0, ca.mmax(ca.vertcat(*diagonal)))
     return Compiled(name, [w, P, Lam, se, sg, x0, lam_b, cw, zero],
                     [g, *columns[:2], J, G, *columns[4:], T, *kkt, probe, hdiag], jit=jit)
 
@@ -198,10 +192,9 @@ class Model:
         self.iz = np.array([np.arange(k * self.nv, k * self.nv + nx) for k in range(N + 1)])
         self.iu = np.array([np.arange(k * self.nv + nx, (k + 1) * self.nv) for k in range(N)])
         self.lbw, self.ubw = self._bounds(ocp)
-        stage_full, stage_first = _stage_functions(ocp, cones, exact)
-        term_full, term_first = _terminal_functions(ocp, cones, exact)
+        stage_full = _stage_function(ocp, cones, exact)
+        term_full = _terminal_function(ocp, cones, exact)
         self._full = _horizon(ocp, "sqp_full", stage_full, term_full, self.lbw, self.ubw, jit)
-        self._first = _horizon(ocp, "sqp_first", stage_first, term_first, self.lbw, self.ubw, jit)
         self._trial = _trial_function(ocp, self.lbw, self.ubw, jit)
         self._rollout = _rollout_function(ocp, jit)
         # Structural nonzeros of ∂F/∂z and ∂F/∂u (row-major flat indices): exact zeros of every A_k, B_k.
@@ -236,17 +229,16 @@ class Model:
         return np.ascontiguousarray(self._rollout(x0, U.T)[0].T)
 
     def evaluate(self, w: np.ndarray, x0: np.ndarray, P: np.ndarray, lam: np.ndarray, se: np.ndarray,
-                 sg: np.ndarray, lam_b: np.ndarray, cw: np.ndarray, hessian: bool = True) -> Evaluation:
-        """Values, derivatives, [Hessian blocks] at w, and the KKT residual's parts at (w, λ, λ_b), cw = c + Σ ν_j e_j."""
+                 sg: np.ndarray, lam_b: np.ndarray, cw: np.ndarray) -> Evaluation:
+        """Values, derivatives, Hessian blocks at w, and the KKT residual's parts at (w, λ, λ_b), cw = c + Σ ν_j e_j."""
         N, nx, nu, nv, no = self.N, self.nx, self.nu, self.nv, self.no
-        out = (self._full if hessian else self._first).flat(w, P.ravel(), lam.ravel(), se, sg, x0, lam_b, cw, 0.0)
+        out = self._full.flat(w, P.ravel(), lam.ravel(), se, sg, x0, lam_b, cw, 0.0)
         # The buffers are the function's own: what the Evaluation keeps is copied.
         g, A, B, J, G, T = out[0], out[1], out[2], out[3].copy(), out[4].reshape(no, -1).copy(), out[-6]
         ev = Evaluation(J, G, g.reshape(N + 1, nx).copy(), A.reshape(N, nx, nx).copy(), B.reshape(N, nx, nu).copy(),
                         kkt=out[-5].copy(), active=out[-4] > 0.5, centre=out[-3].copy(),
                         finite=bool(np.all(np.isfinite(J))) and out[-2][0] == 0.0, hdiag=float(out[-1][0]))
-        if hessian:
-            self._hessian_blocks(ev, out[5:-6], T[no + no * nx :])
+        self._hessian_blocks(ev, out[5:-6], T[no + no * nx :])
         return ev
 
     def _hessian_blocks(self, ev: Evaluation, stage: list[np.ndarray], T: np.ndarray) -> None:
