@@ -164,3 +164,87 @@ def test_condensed_form_needs_a_condensing_solver():
 
     with pytest.raises(ScenarioError, match="qp_form"):
         make_solver("sqp-cvxpy-piqp", {"qp_form": "condensed"})
+
+
+def _iteration(solver, pb, z0, P, scal, guess):
+    """An SQP solve's iteration object at its start (as SQPSolver._solve sets it up), with its QP solver."""
+    from solvers.sqp.loop import Iteration
+    from solvers.sqp.model import SolveData
+
+    bounded = tuple(j for j, _ in scal.bounds)
+    model = solver._model(pb.ocp, ())
+    qp = solver._qp(pb.ocp, model, False, len(bounded))
+    qp.reset()
+    data = SolveData(model, z0, P, np.asarray(scal.weights, float), bounded,
+                     np.array([d for _, d in scal.bounds], float))
+    return Iteration(solver.options, True, data, qp, qp, (), guess, None, [], solver.qp_kind), qp
+
+
+def _start(which: str):
+    """(problem, z0, P, scalarization, guess): paper-lo's cold WS solve, or its LO stage 2 from IPOPT's stage 1."""
+    pb = problem_for("paper-lo")
+    z0, P, cold = pb.start()
+    if which == "ws":
+        a = pb.logistic_alpha(z0[:7])
+        return pb, z0, P, Scalarization((a, 1 - a)), cold
+    r1 = make_solver("ipopt", {"tol": 1e-10}).solve(pb.ocp, z0, P, Scalarization((1.0, 0.0)), cold)
+    return pb, z0, P, Scalarization((0.0, 1.0), ((0, pb.scenario.lo_delta(r1.J[0])),)), Guess(r1.Z, r1.U)
+
+
+@pytest.mark.parametrize("kind", ["piqp", "clarabel"])
+@pytest.mark.parametrize("which", ["ws", "lo"])
+def test_reduced_qp_is_the_riccati_convexified_one(kind, which):
+    """The condensed QP without the Riccati recursion (Iteration._solve_reduced) is the QP the recursion convexifies:
+    the same step, and the same multipliers once the recursion's are corrected by −P_k d_z,k, up to the QP
+    tolerance (1e-10).
+
+    At the first iterates of paper-lo's cold WS solve and of its LO stage 2 (linearised J1 ≤ δ), wherever the
+    reduced Hessian is positive definite; the loop's own steps in between, so that both see its iterates.
+    """
+    pb, z0, P, scal, guess = _start(which)
+    solver = make_solver(f"sqp-{kind}", {"qp_tol": 1e-10, "qp_form": "condensed", "objective_bound": "linear"})
+    run, qp = _iteration(solver, pb, z0, P, scal, guess)
+    compared = 0
+    for _ in range(6):
+        assert not run._evaluate()
+        run.q = run.data.c @ run.ev.G
+        reduced = run._solve_reduced(qp)
+        qp_data, Ps, modified = run._assemble(-run.ev.g)  # the convexified QP (the active bounds' curvature too)
+        ref = qp.solve(qp_data)
+        assert ref.success, ref.status
+        if reduced is not None and Ps is not None and not modified:
+            compared += 1
+            np.testing.assert_allclose(reduced.d, ref.d, rtol=0, atol=1e-8 * max(1.0, np.max(np.abs(ref.d))))
+            y = run._multipliers_of(ref, Ps).ravel()
+            np.testing.assert_allclose(reduced.y, y, rtol=0, atol=1e-7 * max(1.0, np.max(np.abs(y))))
+            np.testing.assert_allclose(reduced.lam_b, ref.lam_b, rtol=0,
+                                       atol=1e-7 * max(1.0, np.max(np.abs(ref.lam_b))))
+            np.testing.assert_allclose(reduced.nu, ref.nu, rtol=1e-7, atol=1e-9)
+        run._take_step(1.0, ref, None, Ps)
+    assert compared >= 3
+
+
+def test_reduced_qp_is_refused_where_it_is_not_convex_or_has_fixed_states():
+    """solve_if_convex: None for an indefinite reduced Hessian, and at once for a QP with fixed states (a terminal set)."""
+    pb, z0, P, scal, guess = _start("ws")
+    solver = make_solver("sqp-piqp", {"qp_form": "condensed"})
+    run, qp = _iteration(solver, pb, z0, P, scal, guess)
+    convex = 0
+    for _ in range(5):
+        assert not run._evaluate()
+        run.q = run.data.c @ run.ev.G
+        data = run._qp_data(run.ev.H, run.ev.HN, run.q, -run.ev.g)
+        if qp.solve_if_convex(data, 1e-8) is not None:
+            convex += 1
+            data.H, data.HN = -data.H, -data.HN  # the reduced Hessian negated
+            assert qp.solve_if_convex(data, 1e-8) is None
+        qp_data, Ps, _ = run._assemble(-run.ev.g)
+        run._take_step(1.0, qp.solve(qp_data), None, Ps)
+    assert convex >= 2
+    pb = problem_for("paper-ws-terminal")
+    z0, P, cold = pb.start()
+    run, qp = _iteration(make_solver("sqp-piqp", {"qp_form": "condensed"}), pb, z0, P, scal, cold)
+    assert qp.cond.n_fixed > 0
+    assert not run._evaluate()
+    run.q = run.data.c @ run.ev.G
+    assert qp.solve_if_convex(run._qp_data(run.ev.H, run.ev.HN, run.q, -run.ev.g), 1e-8) is None

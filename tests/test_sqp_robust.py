@@ -215,7 +215,9 @@ def test_riccati_multipliers_are_the_unmodified_qps():
 
     loop.Iteration._solve_subproblem = spy
     try:
-        make_solver("sqp-piqp", {"max_iter": 30}).solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)), cold)
+        # The sparse form: the condensed one takes the recursion only where the reduced Hessian is not convex.
+        make_solver("sqp-piqp", {"max_iter": 30, "qp_form": "sparse"}).solve(pb.ocp, z0, P, Scalarization((0.5, 0.5)),
+                                                                               cold)
     finally:
         loop.Iteration._solve_subproblem = original
     assert len(checked) >= 2 and max(checked) <= 1e-9, checked

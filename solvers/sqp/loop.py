@@ -1,7 +1,8 @@
 """One SQP solve: the start, the evaluation and termination tests, the subproblem, the step.
 
 Each iteration evaluates the model at w (one call), tests termination on the scaled KKT
-residual (kkt.py), assembles the QP (convexify.py) and solves it, finds the step length
+residual (kkt.py), assembles the QP (convexify.py; in the condensed form, first the blocks as they are,
+convexified only where the reduced Hessian is not positive definite) and solves it, finds the step length
 (globalization.py; full step in RTI) and moves w and the multipliers. With a cone for
 J_j ≤ δ_j and the exact Hessian, the linearised bound takes over once the KKT residual
 is below ``cone_switch`` after a full step, or when the cone QP fails (numerically or infeasible). A subproblem
@@ -21,7 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from problems.ocp import Guess
-from solvers.sqp.convexify import curvature_weights, exact_qp_hessian
+from solvers.sqp.convexify import ACTIVE_RHO, active_curvature, curvature_weights, exact_qp_hessian
 from solvers.sqp.globalization import TINY_STEP, Filter, l1_line_search
 from solvers.sqp.kkt import kkt_residual, multiplier_weights, objective_scaling
 from solvers.sqp.model import Evaluation, SolveData
@@ -82,6 +83,8 @@ class Iteration:
         self.elastic, self.elastic_mu, self.elastic_slack, self.n_elastic = False, 0.0, 0.0, 0
         self.n_rollout = 0
         self.refreshed = False  # the multipliers were refreshed at this iterate (_refresh_multipliers)
+        self.reduced = None  # (H, H_N, q): this iteration's QP is the condensed one of these blocks (_solve_reduced)
+        self.active_pen = None
         self.t_eval = self.t_qp = self.t_conv = 0.0
         self.deadline = time.perf_counter() + options.time_limit if options.time_limit > 0 else np.inf
         self._start(guess)
@@ -170,32 +173,74 @@ class Iteration:
 
         ``linear``: the objective bounds as linearised rows even where the cone is in use (elastic mode).
         """
-        ev, model, data, o = self.ev, self.data.model, self.data, self.o
-        lb, ub = model.lbw - self.w, model.ubw - self.w
+        ev, o = self.ev, self.o
         if self.exact:
             H, HN, qt, Ps, n_mod, pen = exact_qp_hessian(ev, b, self.q, self.nu, self.cones if self.use_cone else (),
                                                          o.convexify, o.min_eig, mirror, ev.active, ev.centre,
-                                                         model.riccati)
+                                                         self.data.model.riccati)
             self.active_pen = (pen, ev.centre)
         else:
             H, HN, qt, Ps, n_mod = ev.H, ev.HN, self.q, None, 0
             self.active_pen = None
-        qp_data = QPData(H=H, HN=HN, q=qt, A=ev.A, B=ev.B, b=b.ravel(), lb=lb, ub=ub)
+        return self._qp_data(H, HN, qt, b, linear), Ps, n_mod
+
+    def _qp_data(self, H: np.ndarray, HN: np.ndarray, q: np.ndarray, b: np.ndarray, linear: bool = False) -> QPData:
+        """The QP at w with these blocks, gradient and equality right-hand side: bounds, cones or linearised rows."""
+        ev, model, data = self.ev, self.data.model, self.data
+        qp_data = QPData(H=H, HN=HN, q=q, A=ev.A, B=ev.B, b=b.ravel(), lb=model.lbw - self.w, ub=model.ubw - self.w)
         if self.use_cone and not linear:
             qp_data.cone_r, qp_data.cone_J, qp_data.cone_JN = ev.cone_r, ev.cone_J, ev.cone_JN
             qp_data.cone_t = [float(np.sqrt(max(d, 0.0))) for d in data.delta]
         elif data.bounded:
             qp_data.lin_g, qp_data.lin_h = ev.G[list(data.bounded)], data.delta - ev.J[list(data.bounded)]
-        return qp_data, Ps, n_mod
+        return qp_data
+
+    def _solve_reduced(self, qp) -> QPSolution | None:
+        """The condensed QP of the exact Hessian's blocks without the Riccati recursion, where its Hessian (the reduced
+        Hessian) is positive definite and the QP is solved; None otherwise (the blocks are then convexified as before).
+
+        The blocks carry the active bounds' curvature of the recursion's first attempt (convexify.exact_qp_hessian:
+        ρ = ACTIVE_RHO[0] × the largest diagonal entry, on the bounds held active at w), so that this is the QP
+        the recursion would convexify: the recursion leaves a QP unchanged on its feasible set wherever it
+        succeeds, so the condensed QP is the same up to rounding, and the recursion and the multipliers'
+        correction by −P_k d_z,k are not needed. (Without that curvature the QP differs where its solution leaves
+        an active bound: authors-lo's cold LO stage 2 took 10 iterations instead of 6.) Not with a cone (its
+        blocks hold the cone's curvature apart) nor in the elastic phase.
+        """
+        t0 = time.perf_counter()
+        ev = self.ev
+        H, HN, q, pen = ev.H, ev.HN, self.q, None
+        if ev.active is not None and np.any(ev.active):
+            rho = ACTIVE_RHO[0] * ev.hdiag
+            H, HN, q = active_curvature(ev.H, ev.HN, self.q, ev.active, ev.centre, rho)
+            pen = np.where(ev.active, rho, 0.0)
+        qp_data = self._qp_data(H, HN, q, -ev.g)
+        self.t_conv += time.perf_counter() - t0
+        sol = qp.solve_if_convex(qp_data, self.o.min_eig)
+        if sol is None:
+            return None
+        self.t_qp += sol.time_s
+        if self.capture is not None:
+            self.capture.append((qp.s, qp_data, sol))
+        if not sol.success:
+            return None
+        self.reduced = (H, HN, q)
+        self.active_pen = None if pen is None else (pen, ev.centre)
+        return sol
 
     def _solve_subproblem(self) -> tuple[QPSolution, np.ndarray | None] | None:
         """(QP solution, Riccati P_k or None); None where the cone QP failed and the linearised bound takes over."""
-        t0 = time.perf_counter()
         self.q = self.data.c @ self.ev.G
+        qp = self.qp_now = self.qp if self.use_cone or not self.cones else self.qp_local
+        self.reduced = None
+        if self.exact and not self.use_cone and not self.elastic and hasattr(qp, "solve_if_convex"):
+            sol = self._solve_reduced(qp)
+            if sol is not None:
+                return sol, None
+        t0 = time.perf_counter()
         qp_data, Ps, n_mod = self._assemble(-self.ev.g)
         self.n_modified += n_mod
         self.t_conv += time.perf_counter() - t0
-        qp = self.qp_now = self.qp if self.use_cone or not self.cones else self.qp_local
         if self.elastic:  # the last subproblem was infeasible: elastic until its slacks vanish
             elastic = self._solve_elastic()
             if elastic is not None:
@@ -273,10 +318,15 @@ class Iteration:
         correction covers every constraint. Where ∇J_j ≈ 0 the corrected bound may have no feasible step: that
         QP fails, and the step is searched without a correction.
         """
-        qp_data, _, _ = self._assemble(-self.ev.g - g_trial)  # same H, so the same P_k
+        if self.reduced is not None:
+            qp_data = self._qp_data(*self.reduced, -self.ev.g - g_trial)
+        else:
+            qp_data, _, _ = self._assemble(-self.ev.g - g_trial)  # same H, so the same P_k
         if qp_data.lin_h is not None:  # the cone is J_j's own (Gauss-Newton) model: no linearisation to correct
             qp_data.lin_h = qp_data.lin_h - bound_error
-        sol = self.qp_now.solve(qp_data)
+        sol = self.qp_now.solve_if_convex(qp_data, 0.0) if self.reduced is not None else self.qp_now.solve(qp_data)
+        if sol is None:
+            return None
         self.t_qp += sol.time_s
         return sol if sol.success else None
 

@@ -23,6 +23,7 @@ solved again in the sparse form (_Fallback). QPSolution.time_s includes the cond
 from __future__ import annotations
 
 import numpy as np
+from scipy.linalg.lapack import dpotrf as _dpotrf
 
 from solvers.sqp.qp.clarabel import ClarabelQP, _settings
 from solvers.sqp.qp.condensing import Condensing
@@ -56,6 +57,28 @@ class _Fallback:
         retry = self._sparse.solve(data)
         retry.time_s += sol.time_s
         return retry
+
+    def solve(self, data: QPData) -> QPSolution:
+        clock = Timer()
+        return self._sparse_retry(data, self._solve_condensed(data, self.cond.condense(data), clock))
+
+    def solve_if_convex(self, data: QPData, floor: float) -> QPSolution | None:
+        """The condensed QP where its Hessian H̄ = Tᵀ H T has Cholesky pivots ≥ ``floor``, else None (nothing solved).
+
+        H̄ is the reduced Hessian: where it is positive definite the condensed QP is convex whatever the blocks
+        H_k are, so the SQP need not convexify them (solvers/sqp/loop.py, Iteration._solve_reduced). No sparse
+        retry: the sparse QP of such blocks need not be convex. None at once where the QP has fixed states (a
+        terminal set): its H̄ need be positive definite only on their null space, and was not in about half the
+        iterations (measured on paper-lo-terminal and authors-lo-section5), each a condensing spent in vain.
+        """
+        if self.cond.n_fixed:
+            return None
+        clock = Timer()
+        c = self.cond.condense(data)
+        factor, info = _dpotrf(c["H"], lower=1)
+        if info != 0 or not np.min(np.diagonal(factor)) ** 2 >= floor:
+            return None
+        return self._solve_condensed(data, c, clock)
 
 
 class CondensedPiqpQP(_Fallback):
@@ -91,9 +114,7 @@ class CondensedPiqpQP(_Fallback):
             args.update(G=np.asfortranarray(G), h_l=gl, h_u=gu)
         return args
 
-    def solve(self, data: QPData) -> QPSolution:
-        s, clock = self.s, Timer()
-        c = self.cond.condense(data)
+    def _solve_condensed(self, data: QPData, c: dict, clock: Timer) -> QPSolution:
         nf = self.cond.n_fixed
         args = self._args(c)
         gl = args.get("h_l", ())
@@ -112,9 +133,7 @@ class CondensedPiqpQP(_Fallback):
         lam_rows = np.concatenate([np.asarray(r.y), zg[:nrow]]) if nf else zg[:nrow]
         du = np.array(r.x)
         d, y, lam_b = self.cond.expand(data, du, np.asarray(r.z_bu) - np.asarray(r.z_bl), lam_rows, zg[nrow:])
-        sol = QPSolution(status_name(status), ok, d, y, lam_b, zg[nrow:].copy(),
-                         int(r.info.iter), clock())
-        return self._sparse_retry(data, sol)
+        return QPSolution(status_name(status), ok, d, y, lam_b, zg[nrow:].copy(), int(r.info.iter), clock())
 
 
 class CondensedClarabelQP(_Fallback):
@@ -205,9 +224,8 @@ class CondensedClarabelQP(_Fallback):
     _run = ClarabelQP._run
     _solve_values = ClarabelQP._solve_values
 
-    def solve(self, data: QPData) -> QPSolution:
-        s, clock = self.s, Timer()
-        c = self.cond.condense(data)
+    def _solve_condensed(self, data: QPData, c: dict, clock: Timer) -> QPSolution:
+        s = self.s
         P, q, A, b = self._values(c, data)
         r, status = self._solve_values(P, q, A, b)
         du, z = np.array(r.x), np.array(r.z)
@@ -227,4 +245,4 @@ class CondensedClarabelQP(_Fallback):
         nus = np.array(nus + list(z[self._lin_row : self._lin_row + s.n_linear]))
         d, y, lam_b = self.cond.expand(data, du, lam_u, lam_rows, nus)
         ok = status in ("Solved", "AlmostSolved")
-        return self._sparse_retry(data, QPSolution(status, ok, d, y, lam_b, nus, int(r.iterations), clock()))
+        return QPSolution(status, ok, d, y, lam_b, nus, int(r.iterations), clock())
