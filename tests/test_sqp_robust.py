@@ -130,9 +130,10 @@ SQP_XFAIL = {
     ("offset:figure8", "lo2"): "started at its own stage-1 local minimum: +9.3e-3",
     ("offset:waypoints", "ws"): _LOCAL.format(gap="1.8e-4"),
     ("offset:waypoints", "lo1"): _LOCAL.format(gap="1.8e-4"),
-    ("builtin:authors-lo-section5", "lo2"): (
+    # PIQP only: sqp-clarabel, which reached its iteration limit here, now converges (it passed as an unexpected success).
+    ("builtin:authors-lo-section5", "lo2", "sqp-piqp"): (
         "J1 ≤ δ linearised from the stage-1 optimum (∇J1 ≈ 0): ν and λ grow about ×2 per iteration (ν 4e6 "
-        "against IPOPT's 33) until the QP fails (PIQP) or the iteration limit (Clarabel, cone then linear)"),
+        "against IPOPT's 33) until the QP fails"),
 }
 
 
@@ -140,7 +141,7 @@ SQP_XFAIL = {
 @pytest.mark.parametrize("stage", STAGES)
 @pytest.mark.parametrize("case", CASES)
 def test_cold_solve_matches_ipopt(request, case, stage, backend):
-    reason = SQP_XFAIL.get((case, stage))
+    reason = SQP_XFAIL.get((case, stage)) or SQP_XFAIL.get((case, stage, backend))
     if reason:
         request.applymarker(_xfail(reason))
     check_cold_solve(case, stage, backend)
