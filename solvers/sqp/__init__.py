@@ -37,8 +37,8 @@ path.
 The subproblem is solved as it is (sparse) or condensed onto the input steps (qp_form; dense, N·nu
 variables, solvers/sqp/qp/condensed.py; the condensing and the expansion of its solution are two compiled
 CasADi functions, solvers/sqp/qp/condensing.py), which pays at short horizons. The condensed QP's
-Hessian is the reduced Hessian itself: where it is positive definite (and no cone or terminal set is in the
-QP) the exact blocks go in as they are, without the convexification (loop.Iteration._solve_reduced).
+Hessian is the reduced Hessian itself: where it is positive definite (and no terminal set is in the QP) the
+exact blocks go in as they are, without the convexification (loop.Iteration._solve_reduced).
 
 Modules: model (the CasADi model and its evaluation: one compiled call per iterate gives the derivatives,
 the KKT residual's terms and the active bounds), convexify (the QP's Hessian blocks; riccati: its

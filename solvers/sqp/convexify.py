@@ -140,11 +140,7 @@ def exact_qp_hessian(ev: Evaluation, b: np.ndarray, q: np.ndarray, nu: np.ndarra
     """
     N, nv = ev.H.shape[0], ev.H.shape[1]
     recursion = riccati or riccati_convexify
-    candidates = []
-    if cones:
-        gn = sum(2.0 * v * np.einsum("kri,krj->kij", Jw, Jw) for v, Jw in zip(nu, ev.cone_J))
-        gnN = sum(2.0 * v * JN.T @ JN for v, JN in zip(nu, ev.cone_JN))
-        candidates.append((ev.H - gn, ev.HN - gnN))
+    candidates = [without_cones(ev, nu)] if cones else []
     candidates.append((ev.H, ev.HN))
     rhos = [0.0]
     if active is not None and np.any(active):
@@ -190,6 +186,13 @@ def exact_qp_hessian(ev: Evaluation, b: np.ndarray, q: np.ndarray, nu: np.ndarra
         return Ht, HtN, qt, Ps, len(candidates), _penalty(active, rhos[0], q)
     return (convexify_blocks(H, how, floor), convexify_blocks(HN, how, floor), qm, None, len(candidates),
             _penalty(active, rhos[0], q))
+
+
+def without_cones(ev: Evaluation, nu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(H_k, H_N) less ν_j · 2 J_rᵀ W J_r of each cone-bounded objective: the curvature the cones do not carry."""
+    gn = sum(2.0 * v * np.einsum("kri,krj->kij", Jw, Jw) for v, Jw in zip(nu, ev.cone_J))
+    gnN = sum(2.0 * v * JN.T @ JN for v, JN in zip(nu, ev.cone_JN))
+    return ev.H - gn, ev.HN - gnN
 
 
 def _penalty(active: np.ndarray | None, rho: float, q: np.ndarray) -> np.ndarray:

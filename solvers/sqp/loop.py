@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from problems.ocp import Guess
-from solvers.sqp.convexify import ACTIVE_RHO, active_curvature, curvature_weights, exact_qp_hessian
+from solvers.sqp.convexify import ACTIVE_RHO, active_curvature, curvature_weights, exact_qp_hessian, without_cones
 from solvers.sqp.globalization import TINY_STEP, Filter, l1_line_search
 from solvers.sqp.kkt import kkt_residual, multiplier_weights, objective_scaling
 from solvers.sqp.model import Evaluation, SolveData
@@ -204,26 +204,34 @@ class Iteration:
         the recursion would convexify: the recursion leaves a QP unchanged on its feasible set wherever it
         succeeds, so the condensed QP is the same up to rounding, and the recursion and the multipliers'
         correction by −P_k d_z,k are not needed. (Without that curvature the QP differs where its solution leaves
-        an active bound: authors-lo's cold LO stage 2 took 10 iterations instead of 6.) Not with a cone (its
-        blocks hold the cone's curvature apart) nor in the elastic phase.
+        an active bound: authors-lo's cold LO stage 2 took 10 iterations instead of 6.) With a cone, the blocks
+        less the curvature the cone carries (convexify.without_cones, the recursion's first candidate). Not in the
+        elastic phase.
         """
-        t0 = time.perf_counter()
         ev = self.ev
-        H, HN, q, pen = ev.H, ev.HN, self.q, None
+        # As the recursion's candidates: with a cone, first the blocks less its curvature, then the whole Hessian.
+        candidates = [without_cones(ev, self.nu), (ev.H, ev.HN)] if self.use_cone else [(ev.H, ev.HN)]
+        pen = None
         if ev.active is not None and np.any(ev.active):
-            rho = ACTIVE_RHO[0] * ev.hdiag
-            H, HN, q = active_curvature(ev.H, ev.HN, self.q, ev.active, ev.centre, rho)
-            pen = np.where(ev.active, rho, 0.0)
-        qp_data = self._qp_data(H, HN, q, -ev.g)
-        self.t_conv += time.perf_counter() - t0
-        sol = qp.solve_if_convex(qp_data, self.o.min_eig)
-        if sol is None:
+            pen = np.where(ev.active, ACTIVE_RHO[0] * ev.hdiag, 0.0)
+        for i, (H, HN) in enumerate(candidates):
+            t0 = time.perf_counter()
+            q = self.q
+            if pen is not None:
+                H, HN, q = active_curvature(H, HN, self.q, ev.active, ev.centre, ACTIVE_RHO[0] * ev.hdiag)
+            qp_data = self._qp_data(H, HN, q, -ev.g)
+            self.t_conv += time.perf_counter() - t0
+            sol = qp.solve_if_convex(qp_data, self.o.min_eig)
+            if sol is not None:
+                break
+        else:
             return None
         self.t_qp += sol.time_s
         if self.capture is not None:
             self.capture.append((qp.s, qp_data, sol))
         if not sol.success:
             return None
+        self.n_modified += i
         self.reduced = (H, HN, q)
         self.active_pen = None if pen is None else (pen, ev.centre)
         return sol
@@ -233,7 +241,7 @@ class Iteration:
         self.q = self.data.c @ self.ev.G
         qp = self.qp_now = self.qp if self.use_cone or not self.cones else self.qp_local
         self.reduced = None
-        if self.exact and not self.use_cone and not self.elastic and hasattr(qp, "solve_if_convex"):
+        if self.exact and not self.elastic and hasattr(qp, "solve_if_convex"):
             sol = self._solve_reduced(qp)
             if sol is not None:
                 return sol, None
