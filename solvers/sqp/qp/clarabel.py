@@ -112,11 +112,13 @@ class ClarabelQP:
         s = self.s
         r = self._run("_solver", self.settings, P, q, A, b)
         status = str(r.status)
-        if status != "Solved" and self._solved_once:
+        if status != "Solved" and self._solved_once and not (s.cone_sizes and status == "AlmostSolved"):
             # Updated in place, the solver keeps the equilibration of the data it was built with; once the
             # subproblems' scaling has moved away from it (Riccati-transformed blocks after mirrored ones,
             # N = 80: AlmostSolved on every QP, the SQP stalled at KKT 2e-3) a solver built afresh on this
-            # data solves it (measured: Solved in 16 iterations). It replaces the old one.
+            # data solves it (measured: Solved in 16 iterations). It replaces the old one. Not for an
+            # AlmostSolved cone QP: in LO stage 2's cone phase most end so, and built afresh they ended so
+            # again in 244 of 260 (paper-lo, 30 steps), the retries 5.9 s of the 9 s in Clarabel.
             self._solver = None
             r = self._run("_solver", self.settings, P, q, A, b)
             status = str(r.status)
