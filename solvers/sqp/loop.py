@@ -211,14 +211,13 @@ class Iteration:
         ev = self.ev
         # As the recursion's candidates: with a cone, first the blocks less its curvature, then the whole Hessian.
         candidates = [without_cones(ev, self.nu), (ev.H, ev.HN)] if self.use_cone else [(ev.H, ev.HN)]
-        pen = None
-        if ev.active is not None and np.any(ev.active):
-            pen = np.where(ev.active, ACTIVE_RHO[0] * ev.hdiag, 0.0)
+        active = ev.active is not None and bool(np.any(ev.active))
+        rho = ACTIVE_RHO[0] * ev.hdiag
         for i, (H, HN) in enumerate(candidates):
             t0 = time.perf_counter()
             q = self.q
-            if pen is not None:
-                H, HN, q = active_curvature(H, HN, self.q, ev.active, ev.centre, ACTIVE_RHO[0] * ev.hdiag)
+            if active:
+                H, HN, q = active_curvature(H, HN, self.q, ev.active, ev.centre, rho)
             qp_data = self._qp_data(H, HN, q, -ev.g)
             self.t_conv += time.perf_counter() - t0
             sol = qp.solve_if_convex(qp_data, self.o.min_eig)
@@ -233,7 +232,7 @@ class Iteration:
             return None
         self.n_modified += i
         self.reduced = (H, HN, q)
-        self.active_pen = None if pen is None else (pen, ev.centre)
+        self.active_pen = (np.where(ev.active, rho, 0.0), ev.centre) if active else None
         return sol
 
     def _solve_subproblem(self) -> tuple[QPSolution, np.ndarray | None] | None:
