@@ -331,9 +331,7 @@ class Iteration:
             qp_data, _, _ = self._assemble(-self.ev.g - g_trial)  # same H, so the same P_k
         if qp_data.lin_h is not None:  # the cone is J_j's own (Gauss-Newton) model: no linearisation to correct
             qp_data.lin_h = qp_data.lin_h - bound_error
-        sol = self.qp_now.solve_if_convex(qp_data, 0.0) if self.reduced is not None else self.qp_now.solve(qp_data)
-        if sol is None:
-            return None
+        sol = self.qp_now.solve_if_convex(qp_data, None) if self.reduced is not None else self.qp_now.solve(qp_data)
         self.t_qp += sol.time_s
         return sol if sol.success else None
 
@@ -458,15 +456,14 @@ class Iteration:
         data = self.data
         model = data.model
         t0 = time.perf_counter()
-        zero = np.zeros(model.n)
-        J, g = model.trial(self.w, zero, 0.0, data.x0, data.P)  # at w itself: w + 0·0, inside its bounds
+        J, g = model.values(self.w, data.x0, data.P)
         if not np.max(np.abs(g[1:])) <= RTI_MAX_DEFECT:
             Z = model.rollout(data.x0, self.w[model.iu])
             if np.all(np.isfinite(Z)):
                 self.w[model.iz] = Z
                 self.lam = np.zeros_like(self.lam)  # the old ones belong to the discarded states
                 self.n_rollout += 1
-                J, _ = model.trial(self.w, zero, 0.0, data.x0, data.P)
+                J, _ = model.values(self.w, data.x0, data.P)
         self.t_eval += time.perf_counter() - t0
         self.J = J
         finite = np.all(np.isfinite(self.w)) and np.all(np.isfinite(J))

@@ -197,6 +197,8 @@ class Model:
         self._full = _horizon(ocp, "sqp_full", stage_full, term_full, self.lbw, self.ubw, jit)
         self._trial = _trial_function(ocp, self.lbw, self.ubw, jit)
         self._rollout = _rollout_function(ocp, jit)
+        self._zero = np.zeros(self.n)
+        self._zero.flags.writeable = False
         # Structural nonzeros of ∂F/∂z and ∂F/∂u (row-major flat indices): exact zeros of every A_k, B_k.
         self.a_pattern, self.b_pattern = _rows(stage_full.sparsity_out(1)), _rows(stage_full.sparsity_out(2))
         # The Gauss-Newton blocks' sparsity is fixed (the exact ones are made dense by the convexification).
@@ -223,6 +225,10 @@ class Model:
         """(J, g (N+1, nx)) at w + αd clipped to the bounds (as Iteration._take_step keeps its iterates)."""
         J, g = self._trial.flat(w, d, alpha, x0, P.ravel())
         return J.copy(), g.reshape(self.N + 1, self.nx).copy()
+
+    def values(self, w: np.ndarray, x0: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(J, g (N+1, nx)) at w itself (inside its bounds), without derivatives: the trial function at α = 0."""
+        return self.trial(w, self._zero, 0.0, x0, P)
 
     def rollout(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
         """States (N+1, nx) that the inputs U (N, nu) give from x̂."""

@@ -62,8 +62,9 @@ class _Fallback:
         clock = Timer()
         return self._sparse_retry(data, self._solve_condensed(data, self.cond.condense(data), clock))
 
-    def solve_if_convex(self, data: QPData, floor: float) -> QPSolution | None:
-        """The condensed QP where its Hessian H̄ = Tᵀ H T has Cholesky pivots ≥ ``floor``, else None (nothing solved).
+    def solve_if_convex(self, data: QPData, floor: float | None) -> QPSolution | None:
+        """The condensed QP where its Hessian H̄ = Tᵀ H T has Cholesky pivots ≥ ``floor``, else None (nothing solved);
+        ``floor`` None: H̄ is known to be (the same blocks as a QP that passed), no test.
 
         H̄ is the reduced Hessian: where it is positive definite the condensed QP is convex whatever the blocks
         H_k are, so the SQP need not convexify them (solvers/sqp/loop.py, Iteration._solve_reduced). No sparse
@@ -75,9 +76,10 @@ class _Fallback:
             return None
         clock = Timer()
         c = self.cond.condense(data)
-        factor, info = _dpotrf(c["H"], lower=1)
-        if info != 0 or not np.min(np.diagonal(factor)) ** 2 >= floor:
-            return None
+        if floor is not None:
+            factor, info = _dpotrf(c["H"], lower=1)
+            if info != 0 or not np.min(np.diagonal(factor)) ** 2 >= floor:
+                return None
         return self._solve_condensed(data, c, clock)
 
 
