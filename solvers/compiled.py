@@ -107,6 +107,8 @@ class Compiled:
         for slot, value in zip(self._args, args):
             if type(value) is np.ndarray and value.ndim == 1:
                 np.copyto(slot, value)  # the common case, a third of the general path's cost
+            elif type(value) is float:
+                slot[:] = value
             else:
                 slot[:] = np.ravel(value, order="F")
 

@@ -14,21 +14,20 @@ from typing import Callable
 import numpy as np
 from scipy.linalg.lapack import dposv as _dposv
 
-from solvers.sqp.kkt import multiplier_weights
 from solvers.sqp.model import Evaluation
 
 
-def curvature_weights(exact: bool, c: np.ndarray, nu: np.ndarray, bounded: tuple,
+def curvature_weights(exact: bool, total: np.ndarray, nu: np.ndarray, bounded: tuple,
                       cones: tuple) -> tuple[np.ndarray, np.ndarray]:
-    """Weights of the exact (se) and Gauss-Newton (sg) objective curvature in the Hessian blocks."""
-    total = multiplier_weights(c, bounded, nu)
+    """Weights of the exact (se) and Gauss-Newton (sg) objective curvature in the Hessian blocks, from the
+    objectives' weights in the Lagrangian, c + Σ ν_j e_j (kkt.multiplier_weights)."""
     if exact:
-        return total, np.zeros_like(c)
+        return total, np.zeros_like(total)
     sg = total.copy()
     for j, v in zip(bounded, nu):
         if j in cones:
             sg[j] -= v  # the cone carries ν · 2 J_rᵀ W J_r itself
-    return np.zeros_like(c), sg
+    return np.zeros_like(total), sg
 
 
 def convexify_blocks(H: np.ndarray, how: str, floor: float) -> np.ndarray:
@@ -143,7 +142,7 @@ def exact_qp_hessian(ev: Evaluation, b: np.ndarray, q: np.ndarray, nu: np.ndarra
     candidates = [without_cones(ev, nu)] if cones else []
     candidates.append((ev.H, ev.HN))
     rhos = [0.0]
-    if active is not None and np.any(active):
+    if active is not None and active.any():
         rhos = [r * ev.hdiag for r in ACTIVE_RHO]  # ev.hdiag = max(1, |diagonal entries of H_k, H_N|)
     centre = np.zeros_like(q) if centre is None else centre
     for i, (H0, HN0) in enumerate([] if mirror else candidates):

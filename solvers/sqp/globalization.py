@@ -89,7 +89,7 @@ class Filter:
             cap = np.maximum(BOUND_EXCESS * np.maximum(1.0, np.abs(delta)), ev.J[b] - delta)
 
         def within_bound(J_t: np.ndarray) -> bool:
-            return not b or bool(np.all(J_t[b] - delta <= cap))
+            return not b or bool((J_t[b] - delta <= cap).all())
 
         def acceptable(alpha: float, slope: float, f_t: float, theta_t: float) -> bool:
             return self._acceptable(phi, theta, tol_phi, alpha, slope, s_f * f_t, theta_t)

@@ -76,8 +76,10 @@ def multiplier_weights(c: np.ndarray, bounded: tuple, nu: np.ndarray) -> np.ndar
 
 def objective_scaling(ev: Evaluation, c: np.ndarray, bounded: tuple) -> tuple[float, np.ndarray]:
     """(s_f, s_b) at the start: IPOPT's gradient-based scaling of f and of each bounded J_j."""
-    s_f = min(1.0, S_MAX / max(float(np.max(np.abs(c @ ev.G))), 1e-300))
-    s_b = np.minimum(1.0, S_MAX / np.maximum(np.max(np.abs(ev.G[list(bounded)]), axis=1, initial=0.0), 1e-300))
+    s_f = min(1.0, S_MAX / max(float(abs(c @ ev.G).max()), 1e-300))
+    if not bounded:
+        return s_f, np.ones(0)
+    s_b = np.minimum(1.0, S_MAX / np.maximum(abs(ev.G[list(bounded)]).max(axis=1, initial=0.0), 1e-300))
     return s_f, s_b
 
 

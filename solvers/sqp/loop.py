@@ -56,8 +56,13 @@ MULTIPLIER_LIMIT = 1e3
 BOUND_HOLD = 1e-2
 
 
+def clip(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """np.clip's result (NaN kept) without its dispatch, a few µs per call on every iteration."""
+    return np.minimum(np.maximum(x, lo), hi)
+
+
 def _multipliers(a: np.ndarray | None, shape: tuple) -> np.ndarray:
-    if a is None or np.shape(a) != shape or not np.all(np.isfinite(a)):
+    if a is None or np.shape(a) != shape or not np.isfinite(a).all():
         return np.zeros(shape)
     return np.array(a, dtype=float)
 
@@ -95,7 +100,7 @@ class Iteration:
         w = np.empty(model.n)
         w[model.iz], w[model.iu] = guess.Z, guess.U
         w[model.iz[0]] = self.data.x0
-        self.w = np.clip(w, model.lbw, model.ubw)
+        self.w = clip(w, model.lbw, model.ubw)
         self.lam = _multipliers(guess.lam_dyn, (N + 1, nx))
         self.lam_b = np.zeros(model.n)
         if guess.lam_u is not None and guess.lam_u.shape == model.iu.shape:
@@ -136,9 +141,9 @@ class Iteration:
         """Values, derivatives and Hessian blocks at w, and the KKT residual; True on a failed evaluation."""
         data = self.data
         t0 = time.perf_counter()
-        self.se, self.sg = curvature_weights(self.exact, data.c, self.nu, data.bounded, self.cones)
-        ev = self.ev = data.model.evaluate(self.w, data.x0, data.P, self.lam, self.se, self.sg, self.lam_b,
-                                           multiplier_weights(data.c, data.bounded, self.nu))
+        cw = multiplier_weights(data.c, data.bounded, self.nu)
+        self.se, self.sg = curvature_weights(self.exact, cw, self.nu, data.bounded, self.cones)
+        ev = self.ev = data.model.evaluate(self.w, data.x0, data.P, self.lam, self.se, self.sg, self.lam_b, cw)
         self.t_eval += time.perf_counter() - t0
         if not ev.finite:
             self.status = "evaluation_failed: non-finite function or derivative"
@@ -211,7 +216,7 @@ class Iteration:
         ev = self.ev
         # As the recursion's candidates: with a cone, first the blocks less its curvature, then the whole Hessian.
         candidates = [without_cones(ev, self.nu), (ev.H, ev.HN)] if self.use_cone else [(ev.H, ev.HN)]
-        active = ev.active is not None and bool(np.any(ev.active))
+        active = ev.active is not None and bool(ev.active.any())
         rho = ACTIVE_RHO[0] * ev.hdiag
         for i, (H, HN) in enumerate(candidates):
             t0 = time.perf_counter()
@@ -281,13 +286,13 @@ class Iteration:
 
     def _elastic_penalty(self) -> float:
         """ELASTIC_MU · max(1, ‖∇f‖∞): the elastic penalty μ at w."""
-        return ELASTIC_MU * max(1.0, float(np.max(np.abs(self.q))))
+        return ELASTIC_MU * max(1.0, float(abs(self.q).max()))
 
     def _multipliers_unusable(self, sol: QPSolution) -> bool:
         """An elastic QP's (the penalty's), or multipliers above MULTIPLIER_LIMIT times the elastic penalty."""
         if sol.loose_rows is not None:
             return True
-        big = max(np.max(np.abs(sol.y)), np.max(np.abs(sol.lam_b)), np.max(np.abs(sol.nu), initial=0.0))
+        big = abs(np.concatenate((sol.y, sol.lam_b, sol.nu))).max()  # NaN: unusable
         return not big <= MULTIPLIER_LIMIT * self._elastic_penalty()
 
     def _solve_elastic(self) -> QPSolution | None:
@@ -363,7 +368,7 @@ class Iteration:
         if self.rti:
             return 1.0, sol, None
         elastic = sol.status.startswith("elastic")
-        if elastic and self.elastic and np.max(np.abs(sol.d)) <= TINY_STEP * (1.0 + np.max(np.abs(self.w))):
+        if elastic and self.elastic and abs(sol.d).max() <= TINY_STEP * (1.0 + abs(self.w).max()):
             self.status = f"locally_infeasible: elastic step vanishes at linearised violation {self.elastic_slack:.1e}"
             return None
         t0 = time.perf_counter()
@@ -376,7 +381,7 @@ class Iteration:
             alpha, self.history, J_new = l1_line_search(self.data, self.w, sol.d, self.ev, self.q, self.mu,
                                                         self.history)
         self.t_eval += time.perf_counter() - t0
-        if alpha is None and np.max(np.abs(sol.d)) <= TINY_STEP * (1.0 + np.max(np.abs(self.w))):
+        if alpha is None and abs(sol.d).max() <= TINY_STEP * (1.0 + abs(self.w).max()):
             alpha = 1.0  # a step at rounding level: merit values cannot tell it apart (IPOPT: tiny step)
         if alpha is None:
             acceptable = self.kkt <= self.o.acceptable_tol
@@ -410,7 +415,7 @@ class Iteration:
         """
         model = self.data.model
         self.refreshed = False
-        w = np.clip(self.w + alpha * sol.d, model.lbw, model.ubw)
+        w = clip(self.w + alpha * sol.d, model.lbw, model.ubw)
         w[: model.nx] = self.data.x0  # d_z0 = 0 up to the QP's rounding: keep z_0 = x̂ exact
         self.w, self.alpha = w, alpha
         if self._multipliers_unusable(sol):
@@ -457,14 +462,14 @@ class Iteration:
         model = data.model
         t0 = time.perf_counter()
         J, g = model.values(self.w, data.x0, data.P)
-        if not np.max(np.abs(g[1:])) <= RTI_MAX_DEFECT:
+        if not abs(g[1:]).max() <= RTI_MAX_DEFECT:
             Z = model.rollout(data.x0, self.w[model.iu])
-            if np.all(np.isfinite(Z)):
+            if np.isfinite(Z).all():
                 self.w[model.iz] = Z
                 self.lam = np.zeros_like(self.lam)  # the old ones belong to the discarded states
                 self.n_rollout += 1
                 J, _ = model.values(self.w, data.x0, data.P)
         self.t_eval += time.perf_counter() - t0
         self.J = J
-        finite = np.all(np.isfinite(self.w)) and np.all(np.isfinite(J))
+        finite = np.isfinite(self.w).all() and np.isfinite(J).all()
         self.status, self.success = ("rti", True) if finite else ("evaluation_failed: non-finite iterate", False)

@@ -41,7 +41,7 @@ class Evaluation:
     kkt: np.ndarray | None = None
     active: np.ndarray | None = None
     centre: np.ndarray | None = None
-    finite: bool = True  # J, ∇J and the stage Hessian blocks all finite
+    finite: bool = True  # J, ∇J and the stage Hessian blocks all finite (the evaluation's probe)
     hdiag: float = 1.0  # max(1, |diagonal entries of H_k and H_N|), the scale of the active bounds' curvature
     H: np.ndarray | None = None
     HN: np.ndarray | None = None
@@ -114,15 +114,15 @@ def _horizon(ocp: OCP, name: str, stage: ca.Function, term: ca.Function, lbw: np
     G = ca.vertcat(*[ca.reshape(o[4], nv, no) for o in outs], ca.reshape(T[no : no + no * nx], nx, no))
     kkt = residual_outputs(G, [ca.reshape(o[1], nx, nx) for o in outs], [ca.reshape(o[2], nu, nx) for o in outs],
                            Lam, lam_b, w, g, cw, lbw, ubw)
-    # Σ x·0 over ∇J and the stage Hessian blocks: 0 where all are finite, NaN otherwise (zero is an input, so
-    # that the product is not simplified away; a sum of the entries themselves could overflow).
-    zero = ca.SX.sym("zero")
-    probe = sum(ca.sum1(ca.sum2(x * zero)) for x in (ca.vec(G), columns[4]))
     # J = Σ_k J_k + J_N summed left to right, as numpy sums the rows of an (N, n_obj) array.
     J = outs[0][3]
     for o in outs[1:]:
         J = J + o[3]
     J = J + T[:no]
+    # Σ x·0 over J, ∇J and the stage Hessian blocks: 0 where all are finite, NaN otherwise (zero is an input, so
+    # that the product is not simplified away; a sum of the entries themselves could overflow).
+    zero = ca.SX.sym("zero")
+    probe = sum(ca.sum1(ca.sum2(x * zero)) for x in (J, ca.vec(G), columns[4]))
     # The scale of the active bounds' curvature (convexify.exact_qp_hessian): max(1, |diagonal entries of H_k, H_N|).
     nN = no + no * nx
     diagonal = [ca.fabs(columns[4][i * nv + i, k]) for k in range(N) for i in range(nv)]
@@ -243,7 +243,7 @@ class Model:
         g, A, B, J, G, T = out[0], out[1], out[2], out[3].copy(), out[4].reshape(no, -1).copy(), out[-6]
         ev = Evaluation(J, G, g.reshape(N + 1, nx).copy(), A.reshape(N, nx, nx).copy(), B.reshape(N, nx, nu).copy(),
                         kkt=out[-5].copy(), active=out[-4] > 0.5, centre=out[-3].copy(),
-                        finite=bool(np.all(np.isfinite(J))) and out[-2][0] == 0.0, hdiag=float(out[-1][0]))
+                        finite=bool(out[-2][0] == 0.0), hdiag=float(out[-1][0]))
         self._hessian_blocks(ev, out[5:-6], T[no + no * nx :])
         return ev
 

@@ -108,8 +108,7 @@ class SQPSolver:
         # afresh: converged in 3 and 5 iterations).
         qp.reset()
         qp_local.reset()
-        if not (np.all(np.isfinite(x0)) and np.all(np.isfinite(P)) and np.all(np.isfinite(delta))
-                and np.all(np.isfinite(guess.Z)) and np.all(np.isfinite(guess.U))):
+        if not all(np.isfinite(a).all() for a in (x0, P, delta, guess.Z, guess.U)):
             return SolveResult.failure(self.name, ocp, guess, "invalid_input: non-finite x0, P, bound or guess",
                                        time.perf_counter() - start)
         data = SolveData(model, x0, P, np.asarray(scal.weights, dtype=float), bounded, delta)

@@ -78,7 +78,7 @@ class _Fallback:
         c = self.cond.condense(data)
         if floor is not None:
             factor, info = _dpotrf(c["H"], lower=1)
-            if info != 0 or not np.min(np.diagonal(factor)) ** 2 >= floor:
+            if info != 0 or not factor.diagonal().min() ** 2 >= floor:
                 return None
         return self._solve_condensed(data, c, clock)
 
