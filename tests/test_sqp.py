@@ -147,6 +147,9 @@ def test_closed_loop_tracks_ipopt(name):
     d = np.column_stack([log.column("x") - ref.column("x"), log.column("y") - ref.column("y")])
     assert np.sqrt(np.mean(np.sum(d**2, axis=1))) < 1e-4
     assert "stat_qp_s" in log.rows[0] and "stat_kkt" in log.rows[0]
+    # The QP solver's own time lies within the QPs' time, which lies within the solve's.
+    for r in log.rows[:-1]:
+        assert 0 < r["stat_qp_solver_s"] <= r["stat_qp_s"] <= r["solve_time_s"]
 
 
 def test_rti_mode_is_one_qp_per_step():

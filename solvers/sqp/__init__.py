@@ -90,7 +90,11 @@ class SQPOptions(Options):
 
 
 STATS = {
-    "qp_s": Stat("s", "time inside the QP solver"),
+    "qp_s": Stat("s", "time in the QPs: the QP solver, and in the condensed form the condensing, the reduced "
+                      "Hessian's positive-definiteness test and the expansion of the solution"),
+    "qp_solver_s": Stat("s", "time inside the QP solver's own calls (its setup or update, and its solve; cvxpy "
+                             "routes: the solve times the solver reports to cvxpy, NaN where it reports none): "
+                             "solve_time_s minus it is the SQP's own time"),
     "eval_s": Stat("s", "time evaluating functions and derivatives (line search included; the KKT residual's terms "
                         "and the active-bound test come from the same compiled call)"),
     "convexify_s": Stat("s", "time making the Hessian blocks convex"),

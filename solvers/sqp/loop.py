@@ -90,7 +90,7 @@ class Iteration:
         self.refreshed = False  # the multipliers were refreshed at this iterate (_refresh_multipliers)
         self.reduced = None  # (H, H_N, q): this iteration's QP is the condensed one of these blocks (_solve_reduced)
         self.active_pen = None
-        self.t_eval = self.t_qp = self.t_conv = 0.0
+        self.t_eval = self.t_qp = self.t_qp_solver = self.t_conv = 0.0
         self.deadline = time.perf_counter() + options.time_limit if options.time_limit > 0 else np.inf
         self._start(guess)
 
@@ -230,7 +230,7 @@ class Iteration:
                 break
         else:
             return None
-        self.t_qp += sol.time_s
+        self._count(sol)
         if self.capture is not None:
             self.capture.append((qp.s, qp_data, sol))
         if not sol.success:
@@ -260,7 +260,7 @@ class Iteration:
         sol = qp.solve(qp_data)
         if self.capture is not None:  # for cross-checks of the QP layer
             self.capture.append((qp.s, qp_data, sol))
-        self.t_qp += sol.time_s
+        self._count(sol)
         if not sol.success and self.use_cone and self.exact:
             # The cone subproblem ran into numerical trouble, or the Gauss-Newton model of J_j ≤ δ_j cannot be met
             # within the linearised dynamics: go on with the linearised bound, elastic only if that fails too.
@@ -275,7 +275,7 @@ class Iteration:
             # and PIQP through cvxpy called such a QP infeasible that native PIQP solves in 14 iterations.
             qp_data, Ps, _ = self._assemble(-self.ev.g, mirror=True)
             sol = qp.solve(qp_data)
-            self.t_qp += sol.time_s
+            self._count(sol)
         if not sol.success:
             # No feasible point of the linearisation (or the solver could not find one): the elastic QP
             # (in RTI too: its one step then minimises the linearised violation, rather than none at all).
@@ -283,6 +283,11 @@ class Iteration:
             if elastic is not None:
                 return elastic, None
         return sol, Ps
+
+    def _count(self, sol: QPSolution) -> None:
+        """A solved QP's times: the adapter's whole solve, and inside the QP solver."""
+        self.t_qp += sol.time_s
+        self.t_qp_solver += sol.solver_s
 
     def _elastic_penalty(self) -> float:
         """ELASTIC_MU · max(1, ‖∇f‖∞): the elastic penalty μ at w."""
@@ -307,7 +312,7 @@ class Iteration:
         tol = self.o.qp_tol or max(1e-10, min(1e-9, 0.1 * self.o.tol))
         sol, slack = solve_elastic(self.qp_kind, s, qp_data, self.elastic_mu, self.scale[1], tol,
                                    max(self.o.qp_max_iter, 500))
-        self.t_qp += sol.time_s
+        self._count(sol)
         if self.capture is not None:
             self.capture.append((s, qp_data, sol))
         self.n_elastic += 1
@@ -337,7 +342,7 @@ class Iteration:
         if qp_data.lin_h is not None:  # the cone is J_j's own (Gauss-Newton) model: no linearisation to correct
             qp_data.lin_h = qp_data.lin_h - bound_error
         sol = self.qp_now.solve_if_convex(qp_data, None) if self.reduced is not None else self.qp_now.solve(qp_data)
-        self.t_qp += sol.time_s
+        self._count(sol)
         return sol if sol.success else None
 
     # -- the step -------------------------------------------------------------------------

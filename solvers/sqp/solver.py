@@ -125,7 +125,7 @@ class SQPSolver:
         lam_z = np.zeros((model.N + 1, model.nx))
         lam_z[1:] = run.lam_b[model.iz[1:]]
         J = run.J if run.J is not None else run.ev.J if run.ev is not None else np.full(model.no, np.nan)
-        stats = {"qp_s": run.t_qp, "eval_s": run.t_eval, "convexify_s": run.t_conv,
+        stats = {"qp_s": run.t_qp, "qp_solver_s": run.t_qp_solver, "eval_s": run.t_eval, "convexify_s": run.t_conv,
                  "overhead_s": max(0.0, elapsed - build_s - run.t_qp - run.t_eval - run.t_conv),
                  "kkt": float(run.kkt), "build_s": build_s, "convexified_stages": float(run.n_modified),
                  "elastic_qps": float(run.n_elastic), "rti_rollouts": float(run.n_rollout)}

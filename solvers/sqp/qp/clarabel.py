@@ -97,15 +97,20 @@ class ClarabelQP:
         return Pv, data.q, np.concatenate(parts)[self._aidx], np.concatenate(bparts)
 
     def _run(self, which: str, settings, P, q, A, b):
+        """Clarabel built (or updated in place) and solved; its time added to ``solver_s``."""
         solver = getattr(self, which)
         if solver is None:
             Pm = sp.csc_matrix((P, self._P.indices, self._P.indptr), shape=self._P.shape)
             Am = sp.csc_matrix((A, self._A.indices, self._A.indptr), shape=self._A.shape)
+            inside = Timer()
             solver = self._clarabel.DefaultSolver(Pm, q, Am, b, self.cones, settings)
             setattr(self, which, solver)
         else:
+            inside = Timer()
             solver.update(P=P, q=q, A=A, b=b)
-        return solver.solve()
+        r = solver.solve()
+        self.solver_s += inside()
+        return r
 
     def _solve_values(self, P, q, A, b):
         """Clarabel on the QP's values, with its two retries: (result, status)."""
@@ -139,6 +144,7 @@ class ClarabelQP:
     def solve(self, data: QPData) -> QPSolution:
         s, clock = self.s, Timer()
         P, q, A, b = self._values(data)
+        self.solver_s = 0.0
         r, status = self._solve_values(P, q, A, b)
         x, z = np.array(r.x), np.array(r.z)
         lam_b = np.zeros(s.n)
@@ -151,7 +157,8 @@ class ClarabelQP:
         nus = [z[row] / (2.0 * t * t) for row, t in zip(self._cone_rows, data.cone_t)]
         nus += list(z[self._lin_row : self._lin_row + s.n_linear])
         ok = status in ("Solved", "AlmostSolved")
-        return QPSolution(status, ok, x, z[: s.n_eq].copy(), lam_b, np.array(nus), int(r.iterations), clock())
+        return QPSolution(status, ok, x, z[: s.n_eq].copy(), lam_b, np.array(nus), int(r.iterations), clock(),
+                          solver_s=self.solver_s)
 
 
 def _settings(clarabel, s: QPStructure, tol: float, max_iter: int, accurate: bool = True):

@@ -56,6 +56,7 @@ class _Fallback:
             self._sparse = self._make_sparse()
         retry = self._sparse.solve(data)
         retry.time_s += sol.time_s
+        retry.solver_s += sol.solver_s
         return retry
 
     def solve(self, data: QPData) -> QPSolution:
@@ -120,6 +121,7 @@ class CondensedPiqpQP(_Fallback):
         nf = self.cond.n_fixed
         args = self._args(c)
         gl = args.get("h_l", ())
+        inside = Timer()
         if self._solver is None:
             solver = configure(self._piqp.DenseSolver(), self.tol, self.max_iter)
             solver.setup(args["P"], args["c"], args.get("A"), args.get("b"), args.get("G"), args.get("h_l"),
@@ -128,6 +130,7 @@ class CondensedPiqpQP(_Fallback):
         else:
             self._solver.update(**args)
         status = self._solver.solve()
+        solver_s = inside()
         r = self._solver.result
         ok = status == self._piqp.PIQP_SOLVED
         zg = np.asarray(r.z_u) - np.asarray(r.z_l) if len(gl) else _EMPTY
@@ -135,7 +138,8 @@ class CondensedPiqpQP(_Fallback):
         lam_rows = np.concatenate([np.asarray(r.y), zg[:nrow]]) if nf else zg[:nrow]
         du = np.array(r.x)
         d, y, lam_b = self.cond.expand(data, du, np.asarray(r.z_bu) - np.asarray(r.z_bl), lam_rows, zg[nrow:])
-        return QPSolution(status_name(status), ok, d, y, lam_b, zg[nrow:].copy(), int(r.info.iter), clock())
+        return QPSolution(status_name(status), ok, d, y, lam_b, zg[nrow:].copy(), int(r.info.iter), clock(),
+                          solver_s=solver_s)
 
 
 class CondensedClarabelQP(_Fallback):
@@ -229,6 +233,7 @@ class CondensedClarabelQP(_Fallback):
     def _solve_condensed(self, data: QPData, c: dict, clock: Timer) -> QPSolution:
         s = self.s
         P, q, A, b = self._values(c, data)
+        self.solver_s = 0.0
         r, status = self._solve_values(P, q, A, b)
         du, z = np.array(r.x), np.array(r.z)
         lam_u = np.zeros(self.cond.nU)
@@ -247,4 +252,4 @@ class CondensedClarabelQP(_Fallback):
         nus = np.array(nus + list(z[self._lin_row : self._lin_row + s.n_linear]))
         d, y, lam_b = self.cond.expand(data, du, lam_u, lam_rows, nus)
         ok = status in ("Solved", "AlmostSolved")
-        return QPSolution(status, ok, d, y, lam_b, nus, int(r.iterations), clock())
+        return QPSolution(status, ok, d, y, lam_b, nus, int(r.iterations), clock(), solver_s=self.solver_s)

@@ -115,6 +115,7 @@ class CvxpyQP:
         self._set_parameters(data)
         cp = self._cp
         error = None
+        solver_s = 0.0  # the solve times the solver reports to cvxpy (NaN where one reports none)
         for kwargs in [self.kwargs, *self.retries]:
             try:
                 with warnings.catch_warnings():  # "solution may be inaccurate" is in the status returned below
@@ -123,6 +124,8 @@ class CvxpyQP:
             except cp.error.SolverError as exc:
                 error = f"solver_error: {exc}".splitlines()[0]
                 continue
+            reported = self.problem.solver_stats.solve_time
+            solver_s += float("nan") if reported is None else float(reported)
             error = None
             if self.problem.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) and self.d.value is not None:
                 break
@@ -142,7 +145,7 @@ class CvxpyQP:
         nus += [float(con.dual_value) for _, _, con in self.lin]
         iters = self.problem.solver_stats.num_iters
         return QPSolution(status, True, np.array(self.d.value), y, lam_b, np.array(nus),
-                          int(iters or 0), clock())
+                          int(iters or 0), clock(), solver_s=solver_s)
 
 
 def _cvxpy_settings(solver: str, tol: float, max_iter: int, cone: bool) -> dict:

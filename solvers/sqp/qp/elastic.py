@@ -82,16 +82,16 @@ def solve_elastic(kind: str, s: QPStructure, data: QPData, mu: float, s_b: np.nd
     prob = ElasticProblem(s, data, mu, s_b)
     solver = ELASTIC_KINDS[kind]
     if solver == "clarabel":
-        x, y, lam, nu, status, ok, it = _clarabel(prob, tol, max_iter)
+        x, y, lam, nu, status, ok, it, solver_s = _clarabel(prob, tol, max_iter)
     elif solver == "piqp":
-        x, y, lam, nu, status, ok, it = _piqp(prob, tol, max_iter)
+        x, y, lam, nu, status, ok, it, solver_s = _piqp(prob, tol, max_iter)
     else:
-        x, y, lam, nu, status, ok, it = _osqp(prob, tol, max_iter)
+        x, y, lam, nu, status, ok, it, solver_s = _osqp(prob, tol, max_iter)
     n, ns = s.n, prob.ns
     tiny = LOOSE * max(1.0, float(np.max(np.abs(data.b), initial=0.0)))
     loose = np.concatenate([np.zeros(s.nx, bool), (x[n : n + ns] + x[n + ns : n + 2 * ns]) > tiny])
     sol = QPSolution(f"elastic: {status}", ok, x[:n].copy(), y, lam[:n].copy(), nu, it, clock(),
-                     loose_rows=loose, loose_bounds=x[n + 2 * ns :] > tiny)
+                     loose_rows=loose, loose_bounds=x[n + 2 * ns :] > tiny, solver_s=solver_s)
     return sol, prob.slack(x) if ok else np.inf
 
 
@@ -110,7 +110,9 @@ def _clarabel(prob: ElasticProblem, tol: float, max_iter: int) -> tuple:
     st.tol_gap_abs = st.tol_gap_rel = st.tol_feas = tol
     st.tol_ktratio = max(tol, 1e-10)
     st.max_iter = max_iter
+    inside = Timer()
     r = clarabel.DefaultSolver(prob.P, prob.c, A, b, cones, st).solve()
+    solver_s = inside()
     x, z = np.array(r.x), np.array(r.z)
     lam = np.zeros(prob.nvar)
     o = m_eq
@@ -120,7 +122,7 @@ def _clarabel(prob: ElasticProblem, tol: float, max_iter: int) -> tuple:
     o += len(lb_i)
     status = str(r.status)
     return x, z[:m_eq].copy(), lam, z[o : o + prob.nb].copy(), status, status in ("Solved", "AlmostSolved"), \
-        int(r.iterations)
+        int(r.iterations), solver_s
 
 
 def _piqp(prob: ElasticProblem, tol: float, max_iter: int) -> tuple:
@@ -135,12 +137,14 @@ def _piqp(prob: ElasticProblem, tol: float, max_iter: int) -> tuple:
     G = prob.G if prob.nb else None
     h_l = np.full(prob.nb, -np.inf) if prob.nb else None
     h_u = prob.h if prob.nb else None
+    inside = Timer()
     solver.setup(prob.P, prob.c, prob.Aeq, prob.beq, G, h_l, h_u, prob.lb, prob.ub)
     status = solver.solve()
+    solver_s = inside()
     r = solver.result
     nu = np.asarray(r.z_u) - np.asarray(r.z_l) if prob.nb else np.zeros(0)
     return (np.array(r.x), np.array(r.y), np.asarray(r.z_bu) - np.asarray(r.z_bl), nu,
-            str(status).removeprefix("Status."), status == piqp.PIQP_SOLVED, int(r.info.iter))
+            str(status).removeprefix("Status."), status == piqp.PIQP_SOLVED, int(r.info.iter), solver_s)
 
 
 def _osqp(prob: ElasticProblem, tol: float, max_iter: int) -> tuple:
@@ -151,11 +155,13 @@ def _osqp(prob: ElasticProblem, tol: float, max_iter: int) -> tuple:
     l = np.concatenate([prob.beq, prob.lb, np.full(prob.nb, -np.inf)])
     u = np.concatenate([prob.beq, prob.ub, prob.h])
     solver = osqp.OSQP()
+    inside = Timer()
     solver.setup(prob.P, prob.c, A, l, u, verbose=False, eps_abs=tol, eps_rel=tol, max_iter=max(max_iter, 10_000),
                  polish=True)
     r = solver.solve()
+    solver_s = inside()
     m_eq = prob.Aeq.shape[0]
     z = np.asarray(r.y)
     status = str(r.info.status)
     return (np.asarray(r.x), z[:m_eq].copy(), z[m_eq : m_eq + prob.nvar].copy(), z[m_eq + prob.nvar :].copy(),
-            status, status in ("solved",), int(r.info.iter))
+            status, status in ("solved",), int(r.info.iter), solver_s)

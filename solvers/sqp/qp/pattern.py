@@ -78,11 +78,12 @@ class QPSolution:
     lam_b: np.ndarray  # bound multipliers on d, > 0 at the upper bound
     nu: np.ndarray  # objective-bound multipliers, cones first then linear rows
     iterations: int
-    time_s: float
+    time_s: float  # the adapter's whole solve (condensing and expansion included)
     # Elastic QP only: which equality rows (n_eq,) and objective bounds keep a slack, whose multipliers are the
     # penalty's (|y| = μ), not estimates of the problem's.
     loose_rows: np.ndarray | None = None
     loose_bounds: np.ndarray | None = None
+    solver_s: float = 0.0  # inside the QP solver's own calls (its setup or update, and its solve)
 
 
 def structural(M: ca.SX, nonzeros: tuple[int, ...] | None) -> ca.SX:

@@ -87,13 +87,15 @@ class PiqpQP:
         s, clock = self.s, Timer()
         Pv = np.concatenate([data.H.ravel(), data.HN.ravel()])[self._pidx]
         Av = np.concatenate([-data.A.ravel(), -data.B.ravel(), [1.0]])[self._aidx]
+        inside = Timer()
         if self._solver is None:
             self._setup(data, Pv, Av)
         else:
             self._update(data, Pv, Av)
         status = self._solver.solve()
+        solver_s = inside()
         r = self._solver.result
         ok = status == self._piqp.PIQP_SOLVED
         nus = np.asarray(r.z_u) - np.asarray(r.z_l) if s.n_linear else np.array([])
         return QPSolution(status_name(status), ok, np.array(r.x), np.array(r.y),
-                          np.asarray(r.z_bu) - np.asarray(r.z_bl), nus, int(r.info.iter), clock())
+                          np.asarray(r.z_bu) - np.asarray(r.z_bl), nus, int(r.info.iter), clock(), solver_s=solver_s)
