@@ -24,19 +24,20 @@ S_MAX = 100.0  # IPOPT's s_max in the scaling of the dual residual
 ACTIVE_GAP = 1e-7  # a bound within this (relative to max(1, |bound|)) of w counts as active in the convexification
 
 
-def residual_outputs(G: ca.SX, At: list[ca.SX], Bt: list[ca.SX], lam: ca.SX, lam_b: ca.SX, w: ca.SX, g: ca.SX,
+def residual_outputs(G: ca.SX, AtL: list[ca.SX], BtL: list[ca.SX], lam: ca.SX, lam_b: ca.SX, w: ca.SX, g: ca.SX,
                      cw: ca.SX, lbw: np.ndarray, ubw: np.ndarray) -> list[ca.SX]:
     """The scale-free parts of the KKT residual and the active-bound test at w, as expressions of the model's.
 
-    G (n × n_obj) the objectives' gradients, At/Bt the stages' A_kᵀ, B_kᵀ, lam (nx × N+1), cw = c + Σ ν_j e_j.
+    G (n × n_obj) the objectives' gradients, AtL/BtL the stages' A_kᵀ λ_{k+1}, B_kᵀ λ_{k+1}, lam (nx × N+1),
+    cw = c + Σ ν_j e_j.
     Outputs: (max|∇L|, max|g|, max λ⁺·gap_u, max λ⁻·gap_l, Σ|λ|, Σ|λ_b|, a NaN probe), the active mask (1.0
     where active), its centre (the step onto the bound). lbw, ubw enter as constants.
     """
-    N, n = len(At), len(lbw)
+    N, n = len(AtL), len(lbw)
     # ∇f + Σ ν_j ∇J_j + λ_b + the dynamics rows' Jcᵀλ (z_0 = x̂: +λ_0; z_{k+1} − F_k: +λ_{k+1}, −A_kᵀ λ_{k+1}, −B_kᵀ λ_{k+1}).
     parts = []
     for k in range(N):
-        parts += [lam[:, k] - ca.mtimes(At[k], lam[:, k + 1]), -ca.mtimes(Bt[k], lam[:, k + 1])]
+        parts += [lam[:, k] - AtL[k], -BtL[k]]
     grad = ca.mtimes(G, cw) + lam_b + ca.vertcat(*parts, lam[:, N])
     fin_l, fin_u = np.isfinite(lbw), np.isfinite(ubw)
     lo, up = ca.fmax(-lam_b, 0), ca.fmax(lam_b, 0)

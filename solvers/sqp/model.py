@@ -51,10 +51,13 @@ class Evaluation:
 
 
 def _stage_function(ocp: OCP, cones: tuple[int, ...], exact: bool) -> ca.Function:
-    """Outputs F, A, B, J_i, ∇J_i, H, [W^{1/2} r_j, W^{1/2} J_r,j] of one stage, one each."""
+    """Outputs F, A, B, J_i, ∇J_i, H, [W^{1/2} r_j, W^{1/2} J_r,j] of one stage, one each, then Aᵀλ and Bᵀλ (the
+    dynamics rows' part of ∇L), the stage's finiteness probe Σ x·0 over J_i, ∇J_i and H (0 where all are finite,
+    NaN otherwise: ``zero`` is an input, so that the product is not simplified away; a sum of the entries themselves
+    could overflow) and max |diag H|."""
     nx, nu, npar, no = ocp.nx, ocp.nu, ocp.np_stage, len(ocp.objectives)
     z, u, p, lam = ca.SX.sym("z", nx), ca.SX.sym("u", nu), ca.SX.sym("p", npar), ca.SX.sym("lam", nx)
-    se, sg = ca.SX.sym("se", no), ca.SX.sym("sg", no)
+    se, sg, zero = ca.SX.sym("se", no), ca.SX.sym("sg", no), ca.SX.sym("zero")
     v = ca.vertcat(z, u)
     wts = [ca.SX.sym(f"W{i}", o.stage_weight.shape[1]) for i, o in enumerate(ocp.objectives)]
     Fz = ocp.dynamics(z, u)
@@ -62,7 +65,8 @@ def _stage_function(ocp: OCP, cones: tuple[int, ...], exact: bool) -> ca.Functio
     Js = [ca.dot(w * r, r) for w, r in zip(wts, res)]
     jac = [ca.jacobian(r, v) for r in res]
     grads = [ca.gradient(J, v).T for J in Js]
-    first = [Fz, _flat(ca.jacobian(Fz, z)), _flat(ca.jacobian(Fz, u)), ca.vertcat(*Js), _flat(ca.vertcat(*grads))]
+    Az, Bu = ca.jacobian(Fz, z), ca.jacobian(Fz, u)
+    first = [Fz, _flat(Az), _flat(Bu), ca.vertcat(*Js), _flat(ca.vertcat(*grads))]
     H = sum(sg[i] * 2 * ca.mtimes(jac[i].T, ca.mtimes(ca.diag(wts[i]), jac[i])) for i in range(no))
     if exact:
         H = H + ca.hessian(sum(se[i] * Js[i] for i in range(no)) - ca.dot(lam, Fz), v)[0]
@@ -70,7 +74,9 @@ def _stage_function(ocp: OCP, cones: tuple[int, ...], exact: bool) -> ca.Functio
     for j in cones:
         sw = ca.sqrt(wts[j])
         full += [sw * res[j], _flat(ca.diag(sw) @ jac[j])]
-    return ca.Function("stage", [z, u, p, lam, se, sg, *wts], full)
+    probe = sum(ca.sum1(ca.sum2(x * zero)) for x in (first[3], first[4], full[5]))
+    full += [ca.mtimes(Az.T, lam), ca.mtimes(Bu.T, lam), probe, ca.mmax(ca.densify(ca.fabs(ca.diag(H))))]
+    return ca.Function("stage", [z, u, p, lam, se, sg, zero, *wts], full)
 
 
 def _terminal_function(ocp: OCP, cones: tuple[int, ...], exact: bool) -> ca.Function:
@@ -96,40 +102,65 @@ def _terminal_function(ocp: OCP, cones: tuple[int, ...], exact: bool) -> ca.Func
 def _horizon(ocp: OCP, name: str, stage: ca.Function, term: ca.Function, lbw: np.ndarray, ubw: np.ndarray,
              jit: bool) -> Compiled:
     """(w, P, Λ, σ_e, σ_g, x̂, λ_b, c_w, 0) → (g, A, B, J, ∇J (n × n_obj), the other stage outputs with one column
-    per stage, the terminal outputs, kkt.residual_outputs, the finiteness probe).
+    per stage, the terminal outputs, kkt.residual_outputs, the finiteness probe, the diagonal's scale).
 
-    Stages inlined; g = (z_0 − x̂, z_{k+1} − F_k). Each stage output's buffer reshaped (N, width) is its stage rows.
+    g = (z_0 − x̂, z_{k+1} − F_k). Each stage output's buffer reshaped (N, width) is its stage rows. In CasADi's
+    virtual machine the stages are inlined; compiled (``jit``), the stage function is called in a loop (its map),
+    so that the C code holds one stage and the part that joins them, not N stages: measured at N = 10, the
+    inlined code (45k lines) compiled in 13 s, the stage (5k) in 1.3 s; the inlined code's compile time and
+    memory grow faster than N (16 min and 7.8 GB of compiler memory at N = 80).
     """
     N, nx, nu, npar, no = ocp.N, ocp.nx, ocp.nu, ocp.np_stage, len(ocp.objectives)
     nv = nx + nu
-    w, x0 = ca.SX.sym("w", N * nv + nx), ca.SX.sym("x0", nx)
-    P, Lam = ca.SX.sym("P", npar, N + 1), ca.SX.sym("Lam", nx, N + 1)
-    se, sg, lam_b, cw = ca.SX.sym("se", no), ca.SX.sym("sg", no), ca.SX.sym("lam_b", N * nv + nx), ca.SX.sym("cw", no)
-    outs = [stage(w[k * nv : k * nv + nx], w[k * nv + nx : (k + 1) * nv], P[:, k], Lam[:, k + 1], se, sg,
-                  *[o.stage_weight[k] for o in ocp.objectives]) for k in range(N)]
+    weights = [np.array([o.stage_weight[k] for k in range(N)], dtype=float).T for o in ocp.objectives]
+    join = _join(ocp, term, lbw, ubw)
+    X = ca.MX if jit else ca.SX
+    w, x0 = X.sym("w", N * nv + nx), X.sym("x0", nx)
+    P, Lam = X.sym("P", npar, N + 1), X.sym("Lam", nx, N + 1)
+    se, sg, lam_b, cw = X.sym("se", no), X.sym("sg", no), X.sym("lam_b", N * nv + nx), X.sym("cw", no)
+    zero = X.sym("zero")
+    if jit:
+        V = ca.reshape(w[: N * nv], nv, N)
+        columns = stage.map(N)(V[:nx, :], V[nx:, :], P[:, :N], Lam[:, 1:], se, sg, zero, *weights)
+    else:
+        outs = [stage(w[k * nv : k * nv + nx], w[k * nv + nx : (k + 1) * nv], P[:, k], Lam[:, k + 1], se, sg, zero,
+                      *[W[:, k] for W in weights]) for k in range(N)]
+        columns = [ca.horzcat(*[o[i] for o in outs]) for i in range(stage.n_out())]
     T = term(w[N * nv :], P[:, N], se, sg)
-    g = ca.vertcat(w[:nx] - x0, *[w[(k + 1) * nv : (k + 1) * nv + nx] - outs[k][0] for k in range(N)])
-    columns = [ca.horzcat(*[o[i] for o in outs]) for i in range(1, stage.n_out())]
+    g, J, G, *kkt, probe, hdiag = join(w, Lam, x0, lam_b, cw, zero, columns[0], *columns[3:5], *columns[-4:], T)
+    return Compiled(name, [w, P, Lam, se, sg, x0, lam_b, cw, zero],
+                    [g, *columns[1:3], J, G, *columns[5:-4], T, *kkt, probe, hdiag], jit=jit)
+
+
+def _join(ocp: OCP, term: ca.Function, lbw: np.ndarray, ubw: np.ndarray) -> ca.Function:
+    """(w, Λ, x̂, λ_b, c_w, 0, the stages' F, J_i, ∇J_i, Aᵀλ, Bᵀλ, probes and max |diag H| with one column per
+    stage, the terminal outputs) → (g, J, ∇J, kkt.residual_outputs, the probe, the diagonal's scale): what joins
+    the stages."""
+    N, nx, nu, no = ocp.N, ocp.nx, ocp.nu, len(ocp.objectives)
+    nv = nx + nu
+    w, x0, Lam = ca.SX.sym("w", N * nv + nx), ca.SX.sym("x0", nx), ca.SX.sym("Lam", nx, N + 1)
+    lam_b, cw, zero = ca.SX.sym("lam_b", N * nv + nx), ca.SX.sym("cw", no), ca.SX.sym("zero")
+    F, AtL, BtL = ca.SX.sym("F", nx, N), ca.SX.sym("AtL", nx, N), ca.SX.sym("BtL", nu, N)
+    Js, grads = ca.SX.sym("J", no, N), ca.SX.sym("grad", nv * no, N)
+    probes, diagonals = ca.SX.sym("probe", 1, N), ca.SX.sym("diag", 1, N)
+    T = ca.SX.sym("T", term.size1_out(0))
+    g = ca.vertcat(w[:nx] - x0, *[w[(k + 1) * nv : (k + 1) * nv + nx] - F[:, k] for k in range(N)])
     # The stage outputs are row-major: their column-major reshape is the transpose.
-    G = ca.vertcat(*[ca.reshape(o[4], nv, no) for o in outs], ca.reshape(T[no : no + no * nx], nx, no))
-    kkt = residual_outputs(G, [ca.reshape(o[1], nx, nx) for o in outs], [ca.reshape(o[2], nu, nx) for o in outs],
-                           Lam, lam_b, w, g, cw, lbw, ubw)
+    G = ca.vertcat(*[ca.reshape(grads[:, k], nv, no) for k in range(N)], ca.reshape(T[no : no + no * nx], nx, no))
+    kkt = residual_outputs(G, [AtL[:, k] for k in range(N)], [BtL[:, k] for k in range(N)], Lam, lam_b, w, g, cw,
+                           lbw, ubw)
     # J = Σ_k J_k + J_N summed left to right, as numpy sums the rows of an (N, n_obj) array.
-    J = outs[0][3]
-    for o in outs[1:]:
-        J = J + o[3]
+    J = Js[:, 0]
+    for k in range(1, N):
+        J = J + Js[:, k]
     J = J + T[:no]
-    # Σ x·0 over J, ∇J and the stage Hessian blocks: 0 where all are finite, NaN otherwise (zero is an input, so
-    # that the product is not simplified away; a sum of the entries themselves could overflow).
-    zero = ca.SX.sym("zero")
-    probe = sum(ca.sum1(ca.sum2(x * zero)) for x in (J, ca.vec(G), columns[4]))
+    # The stages' probes and the terminal J_N and ∇J_N: 0 where all are finite, NaN otherwise.
+    probe = ca.sum2(probes) + ca.sum1(T[: no + no * nx] * zero)
     # The scale of the active bounds' curvature (convexify.exact_qp_hessian): max(1, |diagonal entries of H_k, H_N|).
     nN = no + no * nx
-    diagonal = [ca.fabs(columns[4][i * nv + i, k]) for k in range(N) for i in range(nv)]
-    diagonal += [ca.fabs(T[nN + i * nx + i]) for i in range(nx)]
-    hdiag = ca.fmax(1.0, ca.mmax(ca.vertcat(*diagonal)))
-    return Compiled(name, [w, P, Lam, se, sg, x0, lam_b, cw, zero],
-                    [g, *columns[:2], J, G, *columns[4:], T, *kkt, probe, hdiag], jit=jit)
+    hdiag = ca.fmax(1.0, ca.mmax(ca.vertcat(diagonals.T, *[ca.fabs(T[nN + i * nx + i]) for i in range(nx)])))
+    return ca.Function("sqp_join", [w, Lam, x0, lam_b, cw, zero, F, Js, grads, AtL, BtL, probes, diagonals, T],
+                       [g, J, G, *kkt, probe, hdiag])
 
 
 def _trial_function(ocp: OCP, lbw: np.ndarray, ubw: np.ndarray, jit: bool) -> Compiled:

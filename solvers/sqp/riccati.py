@@ -1,10 +1,11 @@
 """The Riccati recursion of convexify.riccati_convexify as one CasADi function (no Python loop over stages).
 
-The stages are unrolled symbolically: M_k = H_k + C_kᵀ P_{k+1} C_k, the Cholesky factor of M_uu,k
-written out entry by entry (its pivots returned, so that a failed stage is seen from outside: the
-caller falls back to the NumPy recursion, which can project M_uu,k), K_k = M_uu,k⁻¹ M_uz,k,
-P_k = M_zz,k − M_uz,kᵀ K_k − floor·I. Evaluated through solvers.compiled.Compiled (compiled C
-with ``jit``). Array layouts: see Riccati.__call__.
+One stage function, M_k = H_k + C_kᵀ P_{k+1} C_k, the Cholesky factor of M_uu,k written out entry by
+entry (its pivots returned, so that a failed stage is seen from outside: the caller falls back to the
+NumPy recursion, which can project M_uu,k), K_k = M_uu,k⁻¹ M_uz,k, P_k = M_zz,k − M_uz,kᵀ K_k − floor·I,
+called for k = N−1 … 0. Evaluated through solvers.compiled.Compiled: in CasADi's virtual machine the
+stages are inlined; compiled (``jit``) the C code calls the one stage N times (inlined, its compile
+time grew with N: 16.5 s at N = 10). Array layouts: see Riccati.__call__.
 """
 
 from __future__ import annotations
@@ -70,21 +71,22 @@ class Riccati:
         nv = nx + nu
         self.N, self.nx, self.nu, self.nv = N, nx, nu, nv
         n = N * nv + nx
+        X = ca.MX if jit else ca.SX
         # Inputs laid out so that the C-order ravel of the (N, ·, ·) NumPy arrays is their column-major one:
         # blocks stacked side by side, each transposed.
-        H = ca.SX.sym("H", nv, nv * N)  # block k: H_kᵀ (= H_k)
-        HN = ca.SX.sym("HN", nx, nx)
-        At = ca.SX.sym("At", nx, nx * N)  # block k: A_kᵀ
-        Bt = ca.SX.sym("Bt", nu, nx * N)  # block k: B_kᵀ
-        b = ca.SX.sym("b", nx, N + 1)
-        floor = ca.SX.sym("floor")
-        q, pen, centre = ca.SX.sym("q", n), ca.SX.sym("pen", n), ca.SX.sym("centre", n)
+        H = X.sym("H", nv, nv * N)  # block k: H_kᵀ (= H_k)
+        HN = X.sym("HN", nx, nx)
+        At = X.sym("At", nx, nx * N)  # block k: A_kᵀ
+        Bt = X.sym("Bt", nu, nx * N)  # block k: B_kᵀ
+        b = X.sym("b", nx, N + 1)
+        floor = X.sym("floor")
+        q, pen, centre = X.sym("q", n), X.sym("pen", n), X.sym("centre", n)
         stage = _stage(nx, nu, a_pattern, b_pattern)
         # The active bounds' term ½ ρ_j (d_j − c_j)²: ρ_j on the diagonal, −ρ_j c_j in q.
-        P = HN + ca.diag(pen[N * nv :]) - floor * ca.SX.eye(nx)
+        P = HN + ca.diag(pen[N * nv :]) - floor * X.eye(nx)
         Ht, Ps, dq, pivots = [None] * N, [None] * (N + 1), [None] * N, [None] * N
         Ps[N] = P
-        for k in range(N - 1, -1, -1):  # unrolled at build time: the call has no loop
+        for k in range(N - 1, -1, -1):  # SX: unrolled at build time; MX: N calls of the stage
             Hk = H[:, k * nv : (k + 1) * nv] + ca.diag(pen[k * nv : (k + 1) * nv])
             P, Ht[k], dq[k], pivots[k] = stage(P, Hk, At[:, k * nx : (k + 1) * nx],
                                               Bt[:, k * nx : (k + 1) * nx], b[:, k + 1], floor)
