@@ -46,24 +46,49 @@ def state_rows(s: QPStructure) -> tuple[np.ndarray, int]:
     return np.concatenate([rows[held], rows[~held]]), int(np.sum(held))
 
 
+class _Apply:
+    """``apply(name, op, *args)``: op(*args) inlined (CasADi's virtual machine, SX), or compiled (MX) the call of a
+    function of op, made once per name and argument sparsity. The condensing's products (a row of S, a column of
+    H̄, a stage of the backward recursion) are such functions: the C code holds N small ones, not one of O(N²)
+    statements (inlined, the condensing at N = 10 compiled in 46 s, against 3 s)."""
+
+    def __init__(self, mx: bool) -> None:
+        self.mx = mx
+        self._functions: dict = {}
+
+    def __call__(self, name: str, op, *args):
+        if not self.mx:
+            return op(*args)
+        key = (name, *[(a.shape, tuple(a.sparsity().row()), tuple(a.sparsity().colind())) for a in args])
+        if key not in self._functions:
+            syms = [ca.SX.sym(f"a{i}", a.sparsity()) for i, a in enumerate(args)]
+            out = op(*syms)
+            many = isinstance(out, tuple)
+            self._functions[key] = (ca.Function(f"{name}_{len(self._functions)}", syms, list(out) if many else [out]),
+                                    many)
+        fun, many = self._functions[key]
+        out = fun.call(list(args))
+        return tuple(out) if many else out[0]
+
+
 class _Symbols:
     """The symbolic QP data of one structure and its stage blocks (H_k symmetric from the upper triangle)."""
 
-    def __init__(self, s: QPStructure) -> None:
+    def __init__(self, s: QPStructure, X=ca.SX) -> None:
         N, nx, nu, nv = s.N, s.nx, s.nu, s.nv
-        self.H, self.HN = ca.SX.sym("H", nv, nv * N), ca.SX.sym("HN", nx, nx)
-        self.q, self.b = ca.SX.sym("q", s.n), ca.SX.sym("b", s.n_eq)
-        self.At, self.Bt = ca.SX.sym("At", nx, nx * N), ca.SX.sym("Bt", nu, nx * N)
+        self.H, self.HN = X.sym("H", nv, nv * N), X.sym("HN", nx, nx)
+        self.q, self.b = X.sym("q", s.n), X.sym("b", s.n_eq)
+        self.At, self.Bt = X.sym("At", nx, nx * N), X.sym("Bt", nu, nx * N)
         self.data = [self.H, self.HN, self.q, self.At, self.Bt, self.b]
         # Block k of H holds H_kᵀ: its lower triangle is H_k's upper one.
         self.Hk = [structural(ca.tril2symm(ca.tril(self.H[:, k * nv : (k + 1) * nv])), s.h_pattern) for k in range(N)]
         self.HNs = structural(ca.tril2symm(ca.tril(self.HN)), s.hn_pattern)
         self.A = [structural(self.At[:, k * nx : (k + 1) * nx].T, s.a_pattern) for k in range(N)]
         self.B = [structural(self.Bt[:, k * nx : (k + 1) * nx].T, s.b_pattern) for k in range(N)]
-        self.lin_g = ca.SX.sym("lin_g", s.n, s.n_linear)  # column l: the gradient of linear row l
+        self.lin_g = X.sym("lin_g", s.n, s.n_linear)  # column l: the gradient of linear row l
         self.cones = []
         for j, (nr, nrN) in enumerate(s.cone_sizes):
-            r, J, JN = ca.SX.sym(f"r{j}", N * nr + nrN), ca.SX.sym(f"J{j}", nv, nr * N), ca.SX.sym(f"JN{j}", nx, nrN)
+            r, J, JN = X.sym(f"r{j}", N * nr + nrN), X.sym(f"J{j}", nv, nr * N), X.sym(f"JN{j}", nx, nrN)
             self.cones.append((r, [J[:, k * nr : (k + 1) * nr].T for k in range(N)], JN.T, [r, J, JN]))
 
     def cone_inputs(self) -> list:
@@ -76,6 +101,22 @@ class _Symbols:
         return v[k * s.nv + s.nx : (k + 1) * s.nv]
 
 
+def _backward_stage(nx: int):
+    """(W_{j+1}, p_{j+1}, H_j, A_j, B_j, t_j, q_z,j, q_u,j) → (H̄_jj, V_j, q̄_j, p_j, W_j) of the condensing."""
+
+    def stage(W, p, H, A, B, t, qz, qu):
+        Q, M, R = H[:nx, :nx], H[:nx, nx:], H[nx:, nx:]
+        WB = ca.mtimes(W, B)
+        Hjj = ca.triu2symm(ca.triu(R + ca.mtimes(B.T, WB)))  # exactly symmetric: the solvers read one triangle
+        V = M + ca.mtimes(A.T, WB)
+        qbar = qu + ca.mtimes(M.T, t) + ca.mtimes(B.T, p)
+        p = qz + ca.mtimes(Q, t) + ca.mtimes(A.T, p)
+        W = ca.triu2symm(ca.triu(Q + ca.mtimes(A.T, ca.mtimes(W, A))))
+        return Hjj, V, qbar, p, W
+
+    return stage
+
+
 def _condense_function(s: QPStructure, jit: bool) -> Compiled:
     """(H, H_N, q, A, B, b, lb, ub, [lin_g, lin_h], [r, J, J_N per cone]) → the condensed QP's data.
 
@@ -83,41 +124,38 @@ def _condense_function(s: QPStructure, jit: bool) -> Compiled:
     order), [the linear rows and right-hand sides], [r̄, J̄ per cone].
     """
     N, nx, nu, nv = s.N, s.nx, s.nu, s.nv
-    x = _Symbols(s)
-    lb, ub, lin_h = ca.SX.sym("lb", s.n), ca.SX.sym("ub", s.n), ca.SX.sym("lin_h", s.n_linear)
+    X = ca.MX if jit else ca.SX
+    apply = _Apply(jit)
+    x = _Symbols(s, X)
+    lb, ub, lin_h = X.sym("lb", s.n), X.sym("ub", s.n), X.sym("lin_h", s.n_linear)
     A, B, Hk, q = x.A, x.B, x.Hk, x.q
     # Forward: t_k and S_{k,i} (i < k).
     t, S = [x.b[:nx]], [[]]
     for k in range(N):
-        t.append(ca.mtimes(A[k], t[k]) + x.b[(k + 1) * nx : (k + 2) * nx])
-        S.append([ca.mtimes(A[k], Ski) for Ski in S[k]] + [B[k]])
+        t.append(apply("affine", lambda a, v, c: ca.mtimes(a, v) + c, A[k], t[k], x.b[(k + 1) * nx : (k + 2) * nx]))
+        S.append([apply("product", ca.mtimes, A[k], Ski) for Ski in S[k]] + [B[k]])
     # Backward: W_{j+1}, p_{j+1} → the blocks of column j, the gradient q̄_j.
     W, p = x.HNs, q[N * nv :] + ca.mtimes(x.HNs, t[N])
     blocks = [[None] * N for _ in range(N)]
     qbar = [None] * N
     for j in range(N - 1, -1, -1):
-        Q, M, R = Hk[j][:nx, :nx], Hk[j][:nx, nx:], Hk[j][nx:, nx:]
-        WB = ca.mtimes(W, B[j])
-        blocks[j][j] = ca.triu2symm(ca.triu(R + ca.mtimes(B[j].T, WB)))  # exactly symmetric: the solvers read one triangle
-        V = M + ca.mtimes(A[j].T, WB)
+        blocks[j][j], V, qbar[j], p, W = apply("backward", _backward_stage(nx), W, p, Hk[j], A[j], B[j], t[j],
+                                               x.z(q, j, s), x.u(q, j, s))
         for i in range(j):
-            blocks[i][j] = ca.mtimes(S[j][i].T, V)
+            blocks[i][j] = apply("block", lambda a, v: ca.mtimes(a.T, v), S[j][i], V)
             blocks[j][i] = blocks[i][j].T
-        qbar[j] = x.u(q, j, s) + ca.mtimes(M.T, t[j]) + ca.mtimes(B[j].T, p)
-        p = x.z(q, j, s) + ca.mtimes(Q, t[j]) + ca.mtimes(A[j].T, p)
-        W = ca.triu2symm(ca.triu(Q + ca.mtimes(A[j].T, ca.mtimes(W, A[j]))))
     iu = np.concatenate([np.arange(k * nv + nx, (k + 1) * nv) for k in range(N)])
     outputs = [ca.blockcat(blocks), ca.vertcat(*qbar), lb[iu], ub[iu]]
     # The state rows: row i of S_{k,·} with zeros from column block k on.
     rows, _ = state_rows(s)
     G, gl, gu = [], [], []
-    zero = ca.SX(1, nu)
+    zero = X(1, nu)
     for r in rows:
         k, i = divmod(int(r), nx)
         G.append(ca.horzcat(*[Ski[i, :] for Ski in S[k]], *[zero] * (N - k)))
         gl.append(lb[k * nv + i] - t[k][i])
         gu.append(ub[k * nv + i] - t[k][i])
-    outputs += [ca.vertcat(ca.SX(0, N * nu), *G), ca.vertcat(ca.SX(0, 1), *gl), ca.vertcat(ca.SX(0, 1), *gu)]
+    outputs += [ca.vertcat(X(0, N * nu), *G), ca.vertcat(X(0, 1), *gl), ca.vertcat(X(0, 1), *gu)]
     inputs = [*x.data, lb, ub]
     if s.n_linear:
         lin_G, lin_c = [], []
@@ -137,8 +175,8 @@ def _condense_function(s: QPStructure, jit: bool) -> Compiled:
         rows_c, rbar = [], []
         for k in range(N + 1):
             Jz, Ju = (J[k][:, :nx], J[k][:, nx:]) if k < N else (JN, None)
-            blocks_k = [ca.mtimes(Jz, Ski) for Ski in S[k]] + ([Ju] if k < N else [])
-            rows_c.append(ca.horzcat(*blocks_k, *[ca.SX(Jz.shape[0], nu)] * (N - len(blocks_k))))
+            blocks_k = [apply("cone_block", ca.mtimes, Jz, Ski) for Ski in S[k]] + ([Ju] if k < N else [])
+            rows_c.append(ca.horzcat(*blocks_k, *[X(Jz.shape[0], nu)] * (N - len(blocks_k))))
             rbar.append(r[k * nr : k * nr + (nr if k < N else nrN)] + ca.mtimes(Jz, t[k]))
         outputs += [ca.vertcat(*rbar), ca.vertcat(*rows_c)]
     inputs += x.cone_inputs()
