@@ -11,7 +11,7 @@ import pytest
 
 from bench.closed_loop import STATE_COLUMNS, run_closed_loop
 from bench.theorems import theorem2_check
-from problems.ocp import Scalarization
+from problems.ocp import Guess, Scalarization
 from solvers import backend, make_solver
 from solvers.pmp import Theta
 from solvers.pmp.cgmres import continuation
@@ -177,3 +177,31 @@ def test_lo_stage_2_with_the_terminal_set_does_not_fall_back_to_the_stage_1_plan
     assert not fallbacks, fallbacks
     nu = [r["nu"] for r in log.rows[:-1] if r["success"] and r.get("nu") is not None]
     assert max(nu) > 1e5  # the degenerate regime was reached (IPOPT's ν there: 1e5 … 1e7)
+
+
+def test_cgmres_stage_1_updates_are_not_wrong_successes():
+    """authors-lo-section5's stage 1 by C/GMRES: an update is held to the drift bound in ρ_x ‖g‖∞ too, the step
+    μ ← μ + ρ_x g it implies (solvers/pmp/solver.py). With ‖H_ω‖∞ alone, updates with the terminal state still off
+    the set passed the check (‖H_ω‖∞ 96 … 448 against the bound 450, ρ_x ‖g‖∞ 1.2e3 … 4.8e4) and were reported
+    as successes with J1 2.8 … 227 where IPOPT from them finds 0.24 … 0.41 (3 of the first 40 steps' successes),
+    and the corrupted μ failed later steps. Each stage-1 success here is checked against IPOPT from it."""
+    pb = problem_for("authors-lo-section5")
+    solver, ipopt = make_solver("pmp-cgmres"), make_solver("ipopt")
+    stage1 = []
+    solve = solver.solve
+
+    def recording(ocp, x0, P, scal, guess):
+        r = solve(ocp, x0, P, scal, guess)
+        if not scal.bounds:
+            stage1.append((np.array(x0), np.array(P), scal, r))
+        return r
+
+    solver.solve = recording
+    run_closed_loop(pb, solver, steps=40)
+    wrong = []
+    for k, (x0, P, scal, r) in enumerate(stage1):
+        if r.success:
+            ref = ipopt.solve(pb.ocp, x0, P, scal, Guess(r.Z, r.U))
+            if ref.success and r.J[0] > 2.0 * ref.J[0] + 1e-3:
+                wrong.append((k, float(r.J[0]), float(ref.J[0]), r.status))
+    assert sum(r.success for *_, r in stage1) >= 30 and not wrong, wrong

@@ -62,7 +62,8 @@ Methods (``PMPSolver(name, options, method=...)``; backends pmp-newton, pmp-cgmr
   ``success`` means a finite iterate strictly inside the bounds whose residual ‖H_ω‖∞ (in
   stats["stationarity"]) is at most CONTINUATION_STATIONARITY = 1e-2 times max(1, ‖∇f‖∞) at
   the start of the Newton solve that began the continuation (Newton's own tolerance scale,
-  kept through the warm restarts below). An update beyond it (the state jumped further than
+  kept through the warm restarts below), and with state equalities whose multiplier step ρ_x ‖g‖∞
+  (μ ← μ + ρ_x g, below) is within the same bound. An update beyond it (the state jumped further than
   one linearised step follows: measurement noise, a far-off start with saturated inputs) is
   corrected by at most ``corrections`` (default 20) Newton iterations at the current data from
   the update; back within the bound, the step is a success with status "continuation

@@ -157,11 +157,19 @@ class PMPSolver:
             out.ok, out.status = False, "non-finite or infeasible iterate"
         if updating:
             drift = stationarity if out.ok else float("inf")
-            if drift > CONTINUATION_STATIONARITY * out.scale:
+            # With state equalities the update moves μ too, by ρ_x g (below): that step is held to the same bound
+            # (μ + ρ_x g, like H_ω, is a gradient of Φ: the AL term's share of λ_N). ‖H_ω‖∞ alone let 9 of
+            # authors-lo-section5's 100 updates pass at 96 … 448 (bound 450) with ρ_x ‖g‖∞ = 1.2e3 … 4.8e4 (J1 2.8 …
+            # 227, where Newton from them finds 0.13 … 1.2): μ, ~4 at the converged solves, jumped by that, the next
+            # update drifted past correction (5 failed steps) and the restarts from that μ hit max_iter (5 more).
+            # Held to it: 15 → 5 failed steps there, paper-lo-terminal 8 → 6.
+            jump = theta.rho_x * float(np.max(np.abs(fun.states.residual(out.Z)))) if (
+                out.ok and fun.states.equalities) else 0.0
+            if max(drift, jump) > CONTINUATION_STATIONARITY * out.scale:
                 # The update has left the solution it tracks (a jump of the state, e.g. measurement noise,
                 # moves the solution further than one linearised step reaches): Newton at this state,
                 # from the update where it is usable, else from the guess.
-                out = self._correct(fun, out, out.U if out.ok else U, theta, drift)
+                out = self._correct(fun, out, out.U if out.ok else U, theta, drift, jump)
                 stationarity = _checks(fun, out)[1]
         if updating and fun.states.equalities:
             # The state equalities' multipliers: one first-order update per step, μ ← μ + ρ_x g (no outer loop)
@@ -218,16 +226,20 @@ class PMPSolver:
                 alpha *= 0.5
         return out, U
 
-    def _correct(self, fun: Functions, out: _Outcome, U: np.ndarray, theta: Theta, drift: float) -> _Outcome:
-        """At most ``corrections`` Newton iterations from U at the current data after an update past the drift bound.
+    def _correct(self, fun: Functions, out: _Outcome, U: np.ndarray, theta: Theta, drift: float,
+                 jump: float = 0.0) -> _Outcome:
+        """At most ``corrections`` Newton iterations from U at the current data after an update past the drift bound
+        (``drift`` = its ‖H_ω‖∞, ``jump`` = ρ_x ‖g‖∞, the step of the state equalities' multipliers it implies).
 
-        A success when they bring ‖H_ω‖∞ within the bound: the continuation goes on from the corrected
-        solution, with the preconditioner's curvature taken there. Otherwise "continuation drift", and
-        the next call starts over with Newton (nothing is kept for it).
+        A success when they bring ‖H_ω‖∞ within the bound (ρ_x ‖g‖∞ is not held to it there: at Newton's
+        solution of the AL problem μ + ρ_x g is the method of multipliers' own step): the continuation goes on
+        from the corrected solution, with the preconditioner's curvature taken there. Otherwise "continuation
+        drift", and the next call starts over with Newton (nothing is kept for it).
         """
         o = self.options
         bound = CONTINUATION_STATIONARITY * out.scale
-        drifted = (f"continuation drift: ‖H_ω‖∞ = {drift:.2e} > {CONTINUATION_STATIONARITY:g}·{out.scale:.3g}"
+        measure = f"‖H_ω‖∞ = {drift:.2e}" if drift > bound else f"ρ_x ‖g‖∞ = {jump:.2e}"
+        drifted = (f"continuation drift: {measure} > {CONTINUATION_STATIONARITY:g}·{out.scale:.3g}"
                    if np.isfinite(drift) else "non-finite or infeasible iterate")
         if o.corrections == 0:
             out.ok, out.status = False, drifted
@@ -239,7 +251,8 @@ class PMPSolver:
         newton_iterations = f"{iters} Newton iteration{'s' if iters != 1 else ''}"
         if iters > 0 and fun.inside(U, Z) and after <= bound:
             fixed.ok, fixed.D = True, self._curvature(fun, U, theta)
-            fixed.status = f"continuation corrected: ‖H_ω‖∞ = {drift:.2e} → {after:.2e} by {newton_iterations}"
+            before = "" if drift > bound else f"{measure}; "  # the multipliers' step set it off
+            fixed.status = f"continuation corrected: {before}‖H_ω‖∞ = {drift:.2e} → {after:.2e} by {newton_iterations}"
         else:
             fixed.status = f"{drifted}; {after:.2e} after {newton_iterations} ({newton_status})"
         return fixed
