@@ -79,9 +79,9 @@ class SQPOptions(Options):
                                 "KKT residual below which the linearised bound replaces the cone")
     qp_tol: float = option(0.0, lambda k, v: number(k, v, nonneg=True), "0: tol/10 within [1e-10, 1e-9]")
     jit: bool = option(False, flag, "compile the model's functions, the Riccati recursion and the condensing to C "
-                                    "(cached on disk; CasADi's virtual machine otherwise). Pays at short horizons "
-                                    "(paper-ws N = 10: 2x per step); compiling takes 137 s, 354 s, 961 s at N = 20, "
-                                    "40, 80 (7.8 GB of compiler memory at 80), where it is no faster than the VM")
+                                    "(cached on disk; CasADi's virtual machine otherwise): paper-ws about 2x faster "
+                                    "per step at N = 10, 1.2-1.8x at N = 40 and 80; the first closed loop compiles "
+                                    "for about 16 s at N = 10, 65 s at N = 40, 250 s at N = 80")
     qp_max_iter: int = option(200, lambda k, v: integer(k, v, 1, 100_000), "QP iteration limit")
     qp_form: str = option("auto", lambda k, v: choice(k, v, ("auto", "sparse", "condensed")),
                           "the QP as it is (sparse) or in the input steps alone (condensed: dense, N·nu "
