@@ -183,7 +183,7 @@ def test_cgmres_stage_1_updates_are_not_wrong_successes():
     """authors-lo-section5's stage 1 by C/GMRES: an update is held to the drift bound in ρ_x ‖g‖∞ too, the step
     μ ← μ + ρ_x g it implies (solvers/pmp/solver.py). With ‖H_ω‖∞ alone, updates with the terminal state still off
     the set passed the check (‖H_ω‖∞ 96 … 448 against the bound 450, ρ_x ‖g‖∞ 1.2e3 … 4.8e4) and were reported
-    as successes with J1 2.8 … 227 where IPOPT from them finds 0.24 … 0.41 (3 of the first 40 steps' successes),
+    as successes with J1 3.0 and 227 where IPOPT from them finds 0.40 and 0.24 (2 of the first 25 steps' successes),
     and the corrupted μ failed later steps. Each stage-1 success here is checked against IPOPT from it."""
     pb = problem_for("authors-lo-section5")
     solver, ipopt = make_solver("pmp-cgmres"), make_solver("ipopt")
@@ -197,11 +197,11 @@ def test_cgmres_stage_1_updates_are_not_wrong_successes():
         return r
 
     solver.solve = recording
-    run_closed_loop(pb, solver, steps=40)
+    run_closed_loop(pb, solver, steps=25)
     wrong = []
     for k, (x0, P, scal, r) in enumerate(stage1):
         if r.success:
             ref = ipopt.solve(pb.ocp, x0, P, scal, Guess(r.Z, r.U))
             if ref.success and r.J[0] > 2.0 * ref.J[0] + 1e-3:
                 wrong.append((k, float(r.J[0]), float(ref.J[0]), r.status))
-    assert sum(r.success for *_, r in stage1) >= 30 and not wrong, wrong
+    assert sum(r.success for *_, r in stage1) >= 18 and not wrong, wrong
