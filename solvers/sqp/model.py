@@ -128,8 +128,11 @@ def _horizon(ocp: OCP, name: str, stage: ca.Function, term: ca.Function, lbw: np
         columns = [ca.horzcat(*[o[i] for o in outs]) for i in range(stage.n_out())]
     T = term(w[N * nv :], P[:, N], se, sg)
     g, J, G, *kkt, probe, hdiag = join(w, Lam, x0, lam_b, cw, zero, columns[0], *columns[3:5], *columns[-4:], T)
-    return Compiled(name, [w, P, Lam, se, sg, x0, lam_b, cw, zero],
-                    [g, *columns[1:3], J, G, *columns[5:-4], T, *kkt, probe, hdiag], jit=jit)
+    f = Compiled(name, [w, P, Lam, se, sg, x0, lam_b, cw, zero],
+                 [g, *columns[1:3], J, G, *columns[5:-4], T, *kkt, probe, hdiag], jit=jit)
+    if jit and not f.compiled:  # no compiler: the inlined form runs faster in the virtual machine (1.4x)
+        return _horizon(ocp, name, stage, term, lbw, ubw, False)
+    return f
 
 
 def _join(ocp: OCP, term: ca.Function, lbw: np.ndarray, ubw: np.ndarray) -> ca.Function:

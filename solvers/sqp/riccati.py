@@ -60,6 +60,39 @@ def _stage(nx: int, nu: int, a_pattern: tuple[int, ...] | None, b_pattern: tuple
     return ca.Function("riccati_stage", [P, H, At, Bt, b, floor], [Pk, Ht, ca.mtimes(PC.T, b), pivots])
 
 
+def _recursion(N: int, nx: int, nu: int, jit: bool, a_pattern: tuple[int, ...] | None,
+               b_pattern: tuple[int, ...] | None) -> Compiled:
+    """The recursion as one function (Riccati.convexify's inputs and outputs); SX with the stages inlined, or with
+    ``jit`` MX calling the stage N times."""
+    nv = nx + nu
+    n = N * nv + nx
+    X = ca.MX if jit else ca.SX
+    # Inputs laid out so that the C-order ravel of the (N, ·, ·) NumPy arrays is their column-major one:
+    # blocks stacked side by side, each transposed.
+    H = X.sym("H", nv, nv * N)  # block k: H_kᵀ (= H_k)
+    HN = X.sym("HN", nx, nx)
+    At = X.sym("At", nx, nx * N)  # block k: A_kᵀ
+    Bt = X.sym("Bt", nu, nx * N)  # block k: B_kᵀ
+    b = X.sym("b", nx, N + 1)
+    floor = X.sym("floor")
+    q, pen, centre = X.sym("q", n), X.sym("pen", n), X.sym("centre", n)
+    stage = _stage(nx, nu, a_pattern, b_pattern)
+    # The active bounds' term ½ ρ_j (d_j − c_j)²: ρ_j on the diagonal, −ρ_j c_j in q.
+    P = HN + ca.diag(pen[N * nv :]) - floor * X.eye(nx)
+    Ht, Ps, dq, pivots = [None] * N, [None] * (N + 1), [None] * N, [None] * N
+    Ps[N] = P
+    for k in range(N - 1, -1, -1):  # SX: unrolled at build time; MX: N calls of the stage
+        Hk = H[:, k * nv : (k + 1) * nv] + ca.diag(pen[k * nv : (k + 1) * nv])
+        P, Ht[k], dq[k], pivots[k] = stage(P, Hk, At[:, k * nx : (k + 1) * nx],
+                                          Bt[:, k * nx : (k + 1) * nx], b[:, k + 1], floor)
+        Ps[k] = P
+    qa = q - pen * centre
+    qt = ca.vertcat(qa[: N * nv] + ca.vertcat(*dq), qa[N * nv :])
+    return Compiled("sqp_riccati", [H, HN, At, Bt, b, floor, q, pen, centre],
+                    [ca.horzcat(*Ht), qt, ca.horzcat(*Ps), ca.vertcat(*pivots)], jit=jit,
+                    cse=False)  # CSE of the unrolled graph costs seconds; each stage had its own
+
+
 class Riccati:
     """riccati_convexify without projection, one compiled call: (H̃, H̃_N, Δq, P) or None where a pivot < floor.
 
@@ -70,33 +103,10 @@ class Riccati:
                  b_pattern: tuple[int, ...] | None = None) -> None:
         nv = nx + nu
         self.N, self.nx, self.nu, self.nv = N, nx, nu, nv
-        n = N * nv + nx
-        X = ca.MX if jit else ca.SX
-        # Inputs laid out so that the C-order ravel of the (N, ·, ·) NumPy arrays is their column-major one:
-        # blocks stacked side by side, each transposed.
-        H = X.sym("H", nv, nv * N)  # block k: H_kᵀ (= H_k)
-        HN = X.sym("HN", nx, nx)
-        At = X.sym("At", nx, nx * N)  # block k: A_kᵀ
-        Bt = X.sym("Bt", nu, nx * N)  # block k: B_kᵀ
-        b = X.sym("b", nx, N + 1)
-        floor = X.sym("floor")
-        q, pen, centre = X.sym("q", n), X.sym("pen", n), X.sym("centre", n)
-        stage = _stage(nx, nu, a_pattern, b_pattern)
-        # The active bounds' term ½ ρ_j (d_j − c_j)²: ρ_j on the diagonal, −ρ_j c_j in q.
-        P = HN + ca.diag(pen[N * nv :]) - floor * X.eye(nx)
-        Ht, Ps, dq, pivots = [None] * N, [None] * (N + 1), [None] * N, [None] * N
-        Ps[N] = P
-        for k in range(N - 1, -1, -1):  # SX: unrolled at build time; MX: N calls of the stage
-            Hk = H[:, k * nv : (k + 1) * nv] + ca.diag(pen[k * nv : (k + 1) * nv])
-            P, Ht[k], dq[k], pivots[k] = stage(P, Hk, At[:, k * nx : (k + 1) * nx],
-                                              Bt[:, k * nx : (k + 1) * nx], b[:, k + 1], floor)
-            Ps[k] = P
-        qa = q - pen * centre
-        qt = ca.vertcat(qa[: N * nv] + ca.vertcat(*dq), qa[N * nv :])
-        self._f = Compiled("sqp_riccati", [H, HN, At, Bt, b, floor, q, pen, centre],
-                           [ca.horzcat(*Ht), qt, ca.horzcat(*Ps), ca.vertcat(*pivots)], jit=jit,
-                           cse=False)  # CSE of the unrolled graph costs seconds; each stage had its own
-        self._zero = np.zeros(n)
+        self._f = _recursion(N, nx, nu, jit, a_pattern, b_pattern)
+        if jit and not self._f.compiled:  # no compiler: the inlined form runs faster in the virtual machine
+            self._f = _recursion(N, nx, nu, False, a_pattern, b_pattern)
+        self._zero = np.zeros(N * nv + nx)
 
     def convexify(self, H: np.ndarray, HN: np.ndarray, A: np.ndarray, B: np.ndarray, b: np.ndarray, floor: float,
                   q: np.ndarray, pen: np.ndarray,

@@ -180,7 +180,10 @@ def _condense_function(s: QPStructure, jit: bool) -> Compiled:
             rbar.append(r[k * nr : k * nr + (nr if k < N else nrN)] + ca.mtimes(Jz, t[k]))
         outputs += [ca.vertcat(*rbar), ca.vertcat(*rows_c)]
     inputs += x.cone_inputs()
-    return Compiled(f"sqp_condense_{N}_{nx}_{nu}", inputs, outputs, jit=jit)
+    f = Compiled(f"sqp_condense_{N}_{nx}_{nu}", inputs, outputs, jit=jit)
+    if jit and not f.compiled:  # no compiler: the inlined form runs faster in the virtual machine
+        return _condense_function(s, False)
+    return f
 
 
 def _expand_function(s: QPStructure, jit: bool) -> Compiled:
