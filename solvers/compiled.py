@@ -128,6 +128,17 @@ class Compiled:
         return self._res
 
 
+def compiled_or_inlined(build: Callable[[bool], "Compiled"], jit: bool) -> "Compiled":
+    """``build(True)`` (a form written for C: calls of small functions) where it compiles, else ``build(False)``
+    (stages inlined): without a working compiler the call form runs slower in CasADi's virtual machine (the SQP's
+    evaluation at paper-ws: 550 µs against 393 µs)."""
+    if jit:
+        f = build(True)
+        if f.compiled:
+            return f
+    return build(False)
+
+
 _PER_OCP: "weakref.WeakKeyDictionary[Any, dict]" = weakref.WeakKeyDictionary()
 
 

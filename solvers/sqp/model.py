@@ -18,7 +18,7 @@ import casadi as ca
 import numpy as np
 
 from problems.ocp import OCP
-from solvers.compiled import Compiled
+from solvers.compiled import Compiled, compiled_or_inlined
 from solvers.sqp.kkt import residual_outputs
 from solvers.sqp.riccati import riccati_for
 
@@ -128,11 +128,8 @@ def _horizon(ocp: OCP, name: str, stage: ca.Function, term: ca.Function, lbw: np
         columns = [ca.horzcat(*[o[i] for o in outs]) for i in range(stage.n_out())]
     T = term(w[N * nv :], P[:, N], se, sg)
     g, J, G, *kkt, probe, hdiag = join(w, Lam, x0, lam_b, cw, zero, columns[0], *columns[3:5], *columns[-4:], T)
-    f = Compiled(name, [w, P, Lam, se, sg, x0, lam_b, cw, zero],
-                 [g, *columns[1:3], J, G, *columns[5:-4], T, *kkt, probe, hdiag], jit=jit)
-    if jit and not f.compiled:  # no compiler: the inlined form runs faster in the virtual machine (1.4x)
-        return _horizon(ocp, name, stage, term, lbw, ubw, False)
-    return f
+    return Compiled(name, [w, P, Lam, se, sg, x0, lam_b, cw, zero],
+                    [g, *columns[1:3], J, G, *columns[5:-4], T, *kkt, probe, hdiag], jit=jit)
 
 
 def _join(ocp: OCP, term: ca.Function, lbw: np.ndarray, ubw: np.ndarray) -> ca.Function:
@@ -228,7 +225,8 @@ class Model:
         self.lbw, self.ubw = self._bounds(ocp)
         stage_full = _stage_function(ocp, cones, exact)
         term_full = _terminal_function(ocp, cones, exact)
-        self._full = _horizon(ocp, "sqp_full", stage_full, term_full, self.lbw, self.ubw, jit)
+        self._full = compiled_or_inlined(
+            lambda mapped: _horizon(ocp, "sqp_full", stage_full, term_full, self.lbw, self.ubw, mapped), jit)
         self._trial = _trial_function(ocp, self.lbw, self.ubw, jit)
         self._rollout = _rollout_function(ocp, jit)
         self._zero = np.zeros(self.n)

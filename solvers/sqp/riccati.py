@@ -15,7 +15,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from solvers.compiled import Compiled
+from solvers.compiled import Compiled, compiled_or_inlined
 from solvers.sqp.qp.pattern import structural
 
 
@@ -103,9 +103,7 @@ class Riccati:
                  b_pattern: tuple[int, ...] | None = None) -> None:
         nv = nx + nu
         self.N, self.nx, self.nu, self.nv = N, nx, nu, nv
-        self._f = _recursion(N, nx, nu, jit, a_pattern, b_pattern)
-        if jit and not self._f.compiled:  # no compiler: the inlined form runs faster in the virtual machine
-            self._f = _recursion(N, nx, nu, False, a_pattern, b_pattern)
+        self._f = compiled_or_inlined(lambda calls: _recursion(N, nx, nu, calls, a_pattern, b_pattern), jit)
         self._zero = np.zeros(N * nv + nx)
 
     def convexify(self, H: np.ndarray, HN: np.ndarray, A: np.ndarray, B: np.ndarray, b: np.ndarray, floor: float,

@@ -26,7 +26,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from solvers.compiled import Compiled
+from solvers.compiled import Compiled, compiled_or_inlined
 from solvers.sqp.qp.pattern import QPData, QPStructure, structural
 
 
@@ -180,10 +180,7 @@ def _condense_function(s: QPStructure, jit: bool) -> Compiled:
             rbar.append(r[k * nr : k * nr + (nr if k < N else nrN)] + ca.mtimes(Jz, t[k]))
         outputs += [ca.vertcat(*rbar), ca.vertcat(*rows_c)]
     inputs += x.cone_inputs()
-    f = Compiled(f"sqp_condense_{N}_{nx}_{nu}", inputs, outputs, jit=jit)
-    if jit and not f.compiled:  # no compiler: the inlined form runs faster in the virtual machine
-        return _condense_function(s, False)
-    return f
+    return Compiled(f"sqp_condense_{N}_{nx}_{nu}", inputs, outputs, jit=jit)
 
 
 def _expand_function(s: QPStructure, jit: bool) -> Compiled:
@@ -230,7 +227,7 @@ def _expand_function(s: QPStructure, jit: bool) -> Compiled:
 @lru_cache(maxsize=32)
 def _functions(s: QPStructure, jit: bool) -> tuple[Compiled, Compiled]:
     """Both functions of a structure, shared (they hold no problem data; callers take their own buffers)."""
-    return _condense_function(s, jit), _expand_function(s, jit)
+    return compiled_or_inlined(lambda calls: _condense_function(s, calls), jit), _expand_function(s, jit)
 
 
 class Condensing:
