@@ -516,3 +516,18 @@ def test_a_qp_failure_at_an_acceptable_iterate_ends_as_acceptable(fail_below, ex
     assert r.status.startswith(expected) and r.success == (expected == "acceptable"), r.status
     if r.success:
         assert 1e-8 < r.stats["kkt"] <= 1e-6
+
+
+@pytest.mark.parametrize("qp", ["clarabel", "piqp"])
+def test_an_unreachable_terminal_set_ends_as_locally_infeasible(qp):
+    """paper-lo-terminal started 2 m off the path: its terminal set is out of reach within the horizon (IPOPT:
+    Infeasible_Problem_Detected). The elastic QPs' predicted violation settles at the violation θ ≈ 1.6, and the
+    SQP says so instead of reporting a failed line search."""
+    pb = build_problem(_offset("paper-lo-terminal"))
+    z0, P, cold = pb.start()
+    stage1 = Scalarization((1.0, 0.0))
+    ref = make_solver("ipopt").solve(pb.ocp, z0, P, stage1, cold)
+    assert ref.status == "Infeasible_Problem_Detected", ref.status
+    r = make_solver(f"sqp-{qp}").solve(pb.ocp, z0, P, stage1, cold)
+    assert not r.success and r.status.startswith("locally_infeasible"), r.status
+    assert r.iterations <= 20

@@ -23,7 +23,7 @@ import numpy as np
 
 from problems.ocp import Guess
 from solvers.sqp.convexify import ACTIVE_RHO, active_curvature, curvature_weights, exact_qp_hessian, without_cones
-from solvers.sqp.globalization import TINY_STEP, Filter, l1_line_search
+from solvers.sqp.globalization import TINY_STEP, Filter, l1_line_search, violation
 from solvers.sqp.kkt import kkt_residual, multiplier_weights, objective_scaling
 from solvers.sqp.model import Evaluation, SolveData
 from solvers.sqp.qp import QPData, QPSolution
@@ -54,6 +54,12 @@ MULTIPLIER_LIMIT = 1e3
 # (BOUND_HOLD in Iteration._take_step): LO stage 2 starts at the J_1-optimum, where ∇J_1 ≈ 0 and the
 # linearised bound says nothing, and the bound's curvature, not its gradient, decides whether it binds.
 BOUND_HOLD = 1e-2
+# An elastic step whose line search fails, where the elastic QP predicts less than this share of the violation θ
+# away, ends the solve as locally infeasible: the linearisation cannot reduce θ and no step along it does, so w is
+# (to first order) a stationary point of the violation. Measured on the terminal-set scenarios started 2 m off the
+# path (IPOPT: Infeasible_Problem_Detected on paper-lo-terminal, Maximum_Iterations_Exceeded on
+# authors-lo-section5): the predicted violation settles within 0.3 % of θ ≈ 1.6, which no step reduces.
+INFEASIBLE_SHARE = 1e-2
 
 
 def clip(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -436,6 +442,11 @@ class Iteration:
         if alpha is None:
             acceptable = self.kkt <= self.o.acceptable_tol
             self.status, self.success = ("acceptable", True) if acceptable else ("line_search_failed", False)
+            if elastic and not acceptable:
+                theta = violation(self.ev.J, self.ev.g, self.data.bounded, self.data.delta, self.scale[1])
+                if self.elastic_slack >= (1.0 - INFEASIBLE_SHARE) * theta:
+                    self.status = (f"locally_infeasible: violation {theta:.2e}, the elastic QP's prediction "
+                                   f"{self.elastic_slack:.2e}, and no step reduces it")
             return None
         return alpha, sol, J_new
 
