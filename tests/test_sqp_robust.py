@@ -531,3 +531,24 @@ def test_an_unreachable_terminal_set_ends_as_locally_infeasible(qp):
     r = make_solver(f"sqp-{qp}").solve(pb.ocp, z0, P, stage1, cold)
     assert not r.success and r.status.startswith("locally_infeasible"), r.status
     assert r.iterations <= 20
+
+
+def test_a_line_search_stuck_on_nearly_flat_directions_takes_the_proximal_step():
+    """authors-lo-section5 at N = 20: the reduced Hessian has 10 eigenvalues of 2e-11 … 1e-10 beside a largest diagonal
+    entry of 2e5. The stage-1 solve recorded at step 30 of its closed loop without the proximal retry (data file:
+    the state, the stage data and the warm start the controller passed) ran to max_iter there, its line search cut
+    to α ≤ 1e-5; the QP again with σ = 1e-8 · max|diag H| gives a step the filter takes, and it converges to IPOPT's."""
+    from pathlib import Path
+
+    rec = np.load(Path(__file__).parent / "data" / "authors_lo_section5_n20_stage1.npz")
+    pb = build_problem(load_builtin("authors-lo-section5").with_(horizon=20))
+    guess = Guess(rec["Z"], rec["U"], rec["lam_dyn"], rec["lam_u"], rec["lam_z"])
+    stage1 = Scalarization(tuple(rec["weights"]))
+    args = (pb.ocp, rec["x0"], rec["P"], stage1, guess)
+    without = make_solver("sqp-piqp", {"proximal": 0.0}).solve(*args)
+    assert not without.success and without.stats["proximal_qps"] == 0, without.status
+    r = make_solver("sqp-piqp").solve(*args)
+    assert r.success and r.stats["proximal_qps"] >= 1, (r.status, r.stats["proximal_qps"])
+    ref = make_solver("ipopt", TIGHT).solve(*args)
+    assert ref.success
+    assert abs(r.objective - ref.objective) <= 1e-8 * abs(ref.objective)

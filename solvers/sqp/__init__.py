@@ -82,6 +82,9 @@ class SQPOptions(Options):
                                     "(cached on disk; CasADi's virtual machine otherwise): paper-ws about 2x faster "
                                     "per step at N = 10, 1.2-1.8x at N = 40 and 80; the first closed loop compiles "
                                     "for about 16 s at N = 10, 65 s at N = 40, 250 s at N = 80")
+    proximal: float = option(1e-8, lambda k, v: number(k, v, nonneg=True),
+                             "σ relative to max|diag H|: where the line search finds no step above 1e-4, the QP again "
+                             "with σ on its Hessian's diagonal, once per iteration (0: never)")
     qp_max_iter: int = option(200, lambda k, v: integer(k, v, 1, 100_000), "QP iteration limit")
     qp_form: str = option("auto", lambda k, v: choice(k, v, ("auto", "sparse", "condensed")),
                           "the QP as it is (sparse) or in the input steps alone (condensed: dense, N·nu "
@@ -104,6 +107,8 @@ STATS = {
     "build_s": Stat("s", "time building functions and QP patterns (first solve of a problem only)"),
     "convexified_stages": Stat("-", "iterations whose Hessian needed a change to be convex"),
     "elastic_qps": Stat("-", "subproblems solved in their elastic form (no feasible point, or the QP solver failed)"),
+    "proximal_qps": Stat("-", "QPs solved again with a proximal term after the line search found no step above "
+                              "1e-4 (option proximal)"),
     "rti_rollouts": Stat("-", "RTI: 1 where the step's dynamics defects exceeded loop.RTI_MAX_DEFECT and its "
                               "states were replaced by the rollout of its inputs"),
 }

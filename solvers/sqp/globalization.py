@@ -1,8 +1,9 @@
 """Globalisation of the SQP: the filter line search, or a non-monotone ℓ1-merit line search.
 
 The filter line search of Wächter and Biegler (2006), with one second-order correction (of the dynamics
-defects and, where linearised, of the objective bounds) when the full step is rejected (infeasible subproblems go
-to the elastic QP instead of a restoration phase); φ = s_f f is IPOPT's scaled
+defects and, where linearised, of the objective bounds) when the full step is rejected, and the step of the QP with a
+proximal term where backtracking finds nothing above PROXIMAL_ALPHA (infeasible subproblems go to the elastic QP
+instead of a restoration phase); φ = s_f f is IPOPT's scaled
 objective, θ = ‖g‖₁ + Σ s_b max(0, J_j − δ_j) the constraint violation. The option
 "l1-merit" backtracks on f + μ θ against the worst of the last MEMORY accepted iterates.
 """
@@ -28,6 +29,7 @@ GAMMA_THETA, GAMMA_PHI, S_THETA, S_PHI = 1e-5, 1e-5, 1.1, 2.3  # the filter's co
 THETA_MAX = 10.0
 BOUND_EXCESS = 1.0  # see Filter.search
 BACKTRACKS = 40
+PROXIMAL_ALPHA = 1e-4  # a step length below which the line search turns to the proximal QP's step (Filter.search)
 EPS = float(np.finfo(float).eps)
 
 
@@ -59,9 +61,12 @@ class Filter:
         self.theta_max = self.theta_min = None
 
     def search(self, data: SolveData, w: np.ndarray, sol: QPSolution, ev: Evaluation, q: np.ndarray, scale: tuple,
-               nu: np.ndarray, correction: Callable[[np.ndarray, np.ndarray], QPSolution | None] | None = None) -> tuple:
+               nu: np.ndarray, correction: Callable[[np.ndarray, np.ndarray], QPSolution | None] | None = None,
+               proximal: Callable[[], QPSolution | None] | None = None) -> tuple:
         """(α, QP solution, J at the new iterate) of an acceptable step, or (None, sol, None); one second-order
-        correction if α = 1 fails. ``nu``: the iterate's objective-bound multipliers."""
+        correction if α = 1 fails, and once α would fall below PROXIMAL_ALPHA, the search again from α = 1 along
+        ``proximal()``'s step where it gives one (the QP with a proximal term: loop.Iteration._proximal).
+        ``nu``: the iterate's objective-bound multipliers."""
         s_f, s_b = scale
         bounded, delta = data.bounded, data.delta
         b = list(bounded)
@@ -108,6 +113,13 @@ class Filter:
                     f_c, theta_c, _, J_c = trial(data, w, soc.d, 1.0, s_b)
                     if within_bound(J_c) and acceptable(1.0, slope, f_c, theta_c):
                         return 1.0, soc, J_c
+            if proximal is not None and alpha * 0.5 < PROXIMAL_ALPHA:
+                alt, proximal = proximal(), None
+                if alt is not None:
+                    sol, d = alt, alt.d
+                    slope = s_f * float(q @ d)
+                    alpha = 1.0
+                    continue
             alpha *= 0.5
         return None, sol, None
 

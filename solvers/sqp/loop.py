@@ -92,6 +92,7 @@ class Iteration:
         self.use_cone = bool(cones)
         self.qp_kind = qp_kind
         self.elastic, self.elastic_mu, self.elastic_slack, self.n_elastic = False, 0.0, 0.0, 0
+        self.n_proximal = 0
         self.n_rollout = 0
         self.refreshed = False  # the multipliers were refreshed at this iterate (_refresh_multipliers)
         self.reduced = None  # (H, H_N, q): this iteration's QP is the condensed one of these blocks (_solve_reduced)
@@ -351,6 +352,35 @@ class Iteration:
         self._count(sol)
         return sol if sol.success else None
 
+    def _proximal(self) -> QPSolution | None:
+        """The QP at w again with σ = ``proximal`` · max|diag H| added to its Hessian's diagonal, for a line search
+        that found no step above globalization.PROXIMAL_ALPHA (Filter.search): its step leaves alone the directions
+        the Hessian hardly curves, along which the QP's step was long and the trials rose in θ and φ.
+
+        Measured at authors-lo-section5, N = 20: the reduced Hessian has 10 eigenvalues of 2e-11 … 1e-10 (surge
+        forces alternating between stages) beside a largest diagonal entry of 2e5; gradients of 5e-9 along them gave
+        QP steps of ~90, the second-order correction re-solved the same QP, and the filter cut α to 1e-5 … 1e-11
+        until max_iter. 60 closed-loop steps, failed (SQP iterations), without → with it (σ = 1e-8 relative):
+        sqp-piqp 5 (2456) → 3 (2353), sqp-clarabel 8 (2601) → 4 (2495); σ = 1e-12, 1e-10, 1e-6 relative: 1 and 7,
+        2 and 10, 4 and 5 failed. The same failures on paper-lo (N = 10, 40), authors-lo, line-lo (also 2 m off the
+        path), paper-lo-terminal and authors-lo-section5 at N = 10, iterations within 4 %; the cold solves of
+        tests/test_sqp_robust.py are bit-identical. A σ in every QP instead (1e-8) made the terminal-set loops
+        40-75 % slower and failed paper-lo-terminal steps.
+        """
+        self.n_proximal += 1
+        sigma = self.o.proximal * self.ev.hdiag
+        if self.reduced is not None:
+            H, HN, q = self.reduced
+            qp_data = self._qp_data(H + sigma * np.eye(H.shape[-1]), HN + sigma * np.eye(HN.shape[-1]), q, -self.ev.g)
+            sol = self.qp_now.solve_if_convex(qp_data, None)
+        else:
+            qp_data, _, _ = self._assemble(-self.ev.g)  # same H, so the same P_k
+            qp_data.H = qp_data.H + sigma * np.eye(qp_data.H.shape[-1])
+            qp_data.HN = qp_data.HN + sigma * np.eye(qp_data.HN.shape[-1])
+            sol = self.qp_now.solve(qp_data)
+        self._count(sol)
+        return sol if sol.success else None
+
     # -- the step -------------------------------------------------------------------------
     def _multipliers_of(self, sol: QPSolution, Ps: np.ndarray | None) -> np.ndarray:
         """The equality multipliers y of the unmodified QP (the Riccati transformation shifts them by −P_k d_z,k).
@@ -430,7 +460,8 @@ class Iteration:
         t0 = time.perf_counter()
         if self.o.globalization == "filter":
             alpha, sol, J_new = self.filter.search(self.data, self.w, sol, self.ev, self.q, self.scale, self.nu,
-                                                   None if elastic else self._correction)
+                                                   None if elastic else self._correction,
+                                                   None if elastic or not self.o.proximal else self._proximal)
         else:
             y = self._multipliers_of(sol, Ps)
             self.mu = max(self.mu, 1.1 * max(np.max(np.abs(y), initial=0.0), np.max(sol.nu, initial=0.0)) + 1e-8)

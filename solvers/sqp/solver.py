@@ -128,7 +128,8 @@ class SQPSolver:
         stats = {"qp_s": run.t_qp, "qp_solver_s": run.t_qp_solver, "eval_s": run.t_eval, "convexify_s": run.t_conv,
                  "overhead_s": max(0.0, elapsed - build_s - run.t_qp - run.t_eval - run.t_conv),
                  "kkt": float(run.kkt), "build_s": build_s, "convexified_stages": float(run.n_modified),
-                 "elastic_qps": float(run.n_elastic), "rti_rollouts": float(run.n_rollout)}
+                 "elastic_qps": float(run.n_elastic), "proximal_qps": float(run.n_proximal),
+                 "rti_rollouts": float(run.n_rollout)}
         return SolveResult(
             solver=self.name, status=run.status, success=run.success, Z=Z, U=U, J=np.array(J, float),
             objective=float(np.dot(c, J)), iterations=run.it, solve_time_s=elapsed,
