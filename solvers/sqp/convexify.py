@@ -97,6 +97,14 @@ def riccati_convexify(H: np.ndarray, HN: np.ndarray, A: np.ndarray, B: np.ndarra
 SHIFTS = tuple(10.0 ** e for e in range(-12, -4))
 PROJECT = True
 ACTIVE_RHO = (1.0, 1e3, 1e6)  # curvature on the active bounds, relative to the Hessian's diagonal: tried in turn
+# A recursion whose cost-to-go P_k exceeds this many times the Hessian's largest diagonal entry is not used: its
+# blocks carry terms of that size which cancel on the feasible set, beyond what double precision resolves. From
+# paper-ws's cold start at N = 80, P reached 1.5e22 × the diagonal (the unstable open loop over 80 stages):
+# Clarabel and PIQP reported NumericalError, while Clarabel through cvxpy returned "optimal" for a step 500 off
+# the native one, and every step of that closed loop ended at max_iter (25 of 25). Where the recursion worked
+# (closed loops of paper-lo at N = 40, authors-lo-section5 and paper-lo-terminal at N = 20, line-lo at N = 40,
+# paper-ws's warm steps at N = 80), P stayed within 1.6e10 × the diagonal. Refused, the blocks are mirrored.
+RICCATI_LIMIT = 1e13
 
 
 def active_curvature(H: np.ndarray, HN: np.ndarray, q: np.ndarray, active: np.ndarray, centre: np.ndarray,
@@ -150,12 +158,12 @@ def exact_qp_hessian(ev: Evaluation, b: np.ndarray, q: np.ndarray, nu: np.ndarra
             pen = _penalty(active, rho, q)
             if riccati is not None:  # the active bounds' curvature and the recursion in one compiled call
                 out = riccati.convexify(H0, HN0, ev.A, ev.B, b, floor, q, pen, centre)
-                if out is not None:
+                if out is not None and _resolved(out[3], ev.hdiag):
                     return (*out, i, pen)
                 continue
             H, HN, qa = active_curvature(H0, HN0, q, active, centre, rho) if rho else (H0, HN0, q)
             out = riccati_convexify(H, HN, ev.A, ev.B, b, floor)
-            if out is not None:
+            if out is not None and _resolved(out[3], ev.hdiag):
                 Ht, HtN, dq, Ps = out
                 qt = qa.copy()
                 qt[: N * nv] += dq
@@ -171,7 +179,7 @@ def exact_qp_hessian(ev: Evaluation, b: np.ndarray, q: np.ndarray, nu: np.ndarra
         eye_v, eye_x = np.eye(nv), np.eye(HN.shape[0])
         for shift in SHIFTS:
             out = recursion(H + shift * scale * eye_v, HN + shift * scale * eye_x, ev.A, ev.B, b, floor)
-            if out is not None:
+            if out is not None and _resolved(out[3], ev.hdiag):
                 Ht, HtN, dq, Ps = out
                 qt = qm.copy()
                 qt[: N * nv] += dq
@@ -180,9 +188,10 @@ def exact_qp_hessian(ev: Evaluation, b: np.ndarray, q: np.ndarray, nu: np.ndarra
         # Not convex on the feasible set: the Riccati recursion with M_uu,k projected where it must be
         # (the exact Hessian elsewhere), rather than every block mirrored.
         Ht, HtN, dq, Ps = riccati_convexify(H, HN, ev.A, ev.B, b, floor, how)
-        qt = qm.copy()
-        qt[: N * nv] += dq
-        return Ht, HtN, qt, Ps, len(candidates), _penalty(active, rhos[0], q)
+        if _resolved(Ps, ev.hdiag):
+            qt = qm.copy()
+            qt[: N * nv] += dq
+            return Ht, HtN, qt, Ps, len(candidates), _penalty(active, rhos[0], q)
     return (convexify_blocks(H, how, floor), convexify_blocks(HN, how, floor), qm, None, len(candidates),
             _penalty(active, rhos[0], q))
 
@@ -192,6 +201,11 @@ def without_cones(ev: Evaluation, nu: np.ndarray) -> tuple[np.ndarray, np.ndarra
     gn = sum(2.0 * v * np.einsum("kri,krj->kij", Jw, Jw) for v, Jw in zip(nu, ev.cone_J))
     gnN = sum(2.0 * v * JN.T @ JN for v, JN in zip(nu, ev.cone_JN))
     return ev.H - gn, ev.HN - gnN
+
+
+def _resolved(Ps: np.ndarray, hdiag: float) -> bool:
+    """Whether the recursion's P_k stay within RICCATI_LIMIT × max(1, |diag H|) (NaN: not)."""
+    return bool(abs(Ps).max() <= RICCATI_LIMIT * hdiag)
 
 
 def _penalty(active: np.ndarray | None, rho: float, q: np.ndarray) -> np.ndarray:
