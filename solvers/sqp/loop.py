@@ -363,7 +363,7 @@ class Iteration:
         until max_iter. 60 closed-loop steps, failed (SQP iterations), without → with it (σ = 1e-8 relative):
         sqp-piqp 5 (2456) → 3 (2353), sqp-clarabel 8 (2601) → 4 (2495); σ = 1e-12, 1e-10, 1e-6 relative: 1 and 7,
         2 and 10, 4 and 5 failed. The same failures on paper-lo (N = 10, 40), authors-lo, line-lo (also 2 m off the
-        path), paper-lo-terminal and authors-lo-section5 at N = 10, iterations within 4 %; the cold solves of
+        path), paper-lo-terminal and authors-lo-section5 at N = 10, iterations within 5 %; the cold solves of
         tests/test_sqp_robust.py are bit-identical. A σ in every QP instead (1e-8) made the terminal-set loops
         40-75 % slower and failed paper-lo-terminal steps.
         """
