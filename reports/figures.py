@@ -64,6 +64,13 @@ def _color(i: int) -> str:
     return _RUN_COLORS[i % len(_RUN_COLORS)]
 
 
+def _marker_line(i: int) -> tuple[str, str]:
+    """(marker, line style) of line i: a new pair each time the colours come round again, so that more lines than
+    colours stay apart."""
+    cycle = i // len(_RUN_COLORS)
+    return "os^Dv"[cycle % 5], ("-", "--", ":", "-.")[cycle % 4]
+
+
 def _col(run: Run, name: str) -> np.ndarray:
     """A trajectory column as floats (missing → NaN)."""
     return run.traj[name].to_numpy(dtype=float, na_value=np.nan)
@@ -337,7 +344,8 @@ def plot_scaling(table: pd.DataFrame, out_png: str | Path, title: str) -> dict[s
         if len(N) >= 2:
             slopes[solver] = float(np.polyfit(np.log(N), np.log(t), 1)[0])
         label = f"{solver} (slope {slopes[solver]:.2f})" if solver in slopes else solver
-        ax.loglog(N, t, "o-", color=_color(i), lw=1.3, label=label)
+        marker, line = _marker_line(i)
+        ax.loglog(N, t, marker=marker, linestyle=line, color=_color(i), lw=1.3, label=label)
     ax.set_xlabel("horizon N")
     ax.set_ylabel("median solve time per warm step [ms]")
     ax.set_title(title)

@@ -219,3 +219,11 @@ def test_overlay_pngs(runs: list[Run], tmp_path: Path) -> None:
     assert_png(tmp_path / "inputs.png")
     assert_png(tmp_path / "values.png")
     assert plt.get_fignums() == []
+
+
+def test_lines_beyond_the_colours_stay_apart():
+    """The comparison's scaling figure has 14 solvers against 9 colours: colour, marker and line style never repeat."""
+    from reports.figures import _color, _marker_line
+
+    styles = [(_color(i), *_marker_line(i)) for i in range(36)]
+    assert len(set(styles)) == len(styles)
