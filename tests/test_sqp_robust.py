@@ -556,8 +556,8 @@ def test_a_line_search_stuck_on_nearly_flat_directions_takes_the_proximal_step()
 
 def test_a_riccati_transformation_beyond_double_precision_is_not_used():
     """paper-ws at N = 80 from the cold start: the recursion's P_k reach 1.5e22 × the Hessian's diagonal, blocks
-    whose terms cancel beyond double precision. Clarabel through cvxpy called that QP "optimal" (a step 500 off the
-    native solver's) and the solve ended at max_iter; with such blocks mirrored instead it converges to IPOPT's."""
+    whose terms cancel beyond double precision. Clarabel through cvxpy called that QP "optimal" (native Clarabel:
+    NumericalError) and the solve ended at max_iter; with such blocks mirrored instead it converges to IPOPT's."""
     pb = build_problem(load_builtin("paper-ws").with_(horizon=80))
     z0, P, cold = pb.start()
     a = pb.logistic_alpha(pb.initial_xi())

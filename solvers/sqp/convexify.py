@@ -99,11 +99,11 @@ PROJECT = True
 ACTIVE_RHO = (1.0, 1e3, 1e6)  # curvature on the active bounds, relative to the Hessian's diagonal: tried in turn
 # A recursion whose cost-to-go P_k exceeds this many times the Hessian's largest diagonal entry is not used: its
 # blocks carry terms of that size which cancel on the feasible set, beyond what double precision resolves. From
-# paper-ws's cold start at N = 80, P reached 1.5e22 × the diagonal (the unstable open loop over 80 stages):
-# Clarabel and PIQP reported NumericalError, while Clarabel through cvxpy returned "optimal" for a step 500 off
-# the native one, and every step of that closed loop ended at max_iter (25 of 25). Where the recursion worked
-# (closed loops of paper-lo at N = 40, authors-lo-section5 and paper-lo-terminal at N = 20, line-lo at N = 40,
-# paper-ws's warm steps at N = 80), P stayed within 1.6e10 × the diagonal. Refused, the blocks are mirrored.
+# paper-ws's cold start at N = 80, P reached 1.5e22 × the diagonal (the unstable open loop over 80 stages): native
+# Clarabel reported NumericalError (and the SQP retried with mirrored blocks), while Clarabel through cvxpy returned
+# "optimal", a step of 500 in the ∞-norm, and every step of that closed loop ended at max_iter (25 of 25). Where the
+# recursion worked (closed loops of paper-lo at N = 40, authors-lo-section5 and paper-lo-terminal at N = 20, line-lo
+# at N = 40, paper-ws's warm steps at N = 80), P stayed within 1.6e10 × the diagonal. Refused, the blocks are mirrored.
 RICCATI_LIMIT = 1e13
 
 
