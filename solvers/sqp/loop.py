@@ -96,6 +96,7 @@ class Iteration:
         self.n_rollout = 0
         self.refreshed = False  # the multipliers were refreshed at this iterate (_refresh_multipliers)
         self.reduced = None  # (H, H_N, q): this iteration's QP is the condensed one of these blocks (_solve_reduced)
+        self.solved = None  # otherwise the data of the (sparse or condensed) QP this iteration's step solves
         self.active_pen = None
         self.t_eval = self.t_qp = self.t_qp_solver = self.t_conv = 0.0
         self.deadline = time.perf_counter() + options.time_limit if options.time_limit > 0 else np.inf
@@ -251,7 +252,7 @@ class Iteration:
         """(QP solution, Riccati P_k or None); None where the cone QP failed and the linearised bound takes over."""
         self.q = self.data.c @ self.ev.G
         qp = self.qp_now = self.qp if self.use_cone or not self.cones else self.qp_local
-        self.reduced = None
+        self.reduced = self.solved = None
         if self.exact and not self.elastic and hasattr(qp, "solve_if_convex"):
             sol = self._solve_reduced(qp)
             if sol is not None:
@@ -289,6 +290,7 @@ class Iteration:
             elastic = self._solve_elastic()
             if elastic is not None:
                 return elastic, None
+        self.solved = qp_data
         return sol, Ps
 
     def _count(self, sol: QPSolution) -> None:
@@ -361,7 +363,7 @@ class Iteration:
         forces alternating between stages) beside a largest diagonal entry of 2e5; gradients of 5e-9 along them gave
         QP steps of ~90, the second-order correction re-solved the same QP, and the filter cut α to 1e-5 … 1e-11
         until max_iter. 60 closed-loop steps, failed (SQP iterations), without → with it (σ = 1e-8 relative):
-        sqp-piqp 5 (2456) → 3 (2353), sqp-clarabel 8 (2601) → 4 (2495); σ = 1e-12, 1e-10, 1e-6 relative: 1 and 7,
+        sqp-piqp 5 (2456) → 3 (2361), sqp-clarabel 8 (2601) → 4 (2495); σ = 1e-12, 1e-10, 1e-6 relative: 1 and 7,
         2 and 10, 4 and 5 failed. The same failures on paper-lo (N = 10, 40), authors-lo, line-lo (also 2 m off the
         path), paper-lo-terminal and authors-lo-section5 at N = 10, iterations within 5 %; the cold solves of
         tests/test_sqp_robust.py are bit-identical. A σ in every QP instead (1e-8) made the terminal-set loops
@@ -373,10 +375,9 @@ class Iteration:
             H, HN, q = self.reduced
             qp_data = self._qp_data(H + sigma * np.eye(H.shape[-1]), HN + sigma * np.eye(HN.shape[-1]), q, -self.ev.g)
             sol = self.qp_now.solve_if_convex(qp_data, None)
-        else:
-            qp_data, _, _ = self._assemble(-self.ev.g)  # same H, so the same P_k
-            qp_data.H = qp_data.H + sigma * np.eye(qp_data.H.shape[-1])
-            qp_data.HN = qp_data.HN + sigma * np.eye(qp_data.HN.shape[-1])
+        else:  # the QP the step solved (Riccati-transformed or mirrored: its P_k stand for this one's multipliers)
+            qp = self.solved
+            qp_data = replace(qp, H=qp.H + sigma * np.eye(qp.H.shape[-1]), HN=qp.HN + sigma * np.eye(qp.HN.shape[-1]))
             sol = self.qp_now.solve(qp_data)
         self._count(sol)
         return sol if sol.success else None
