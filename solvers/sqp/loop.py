@@ -97,6 +97,7 @@ class Iteration:
         self.refreshed = False  # the multipliers were refreshed at this iterate (_refresh_multipliers)
         self.reduced = None  # (H, H_N, q): this iteration's QP is the condensed one of these blocks (_solve_reduced)
         self.solved = None  # otherwise the data of the (sparse or condensed) QP this iteration's step solves
+        self.mirrored = False  # that QP has every block mirrored: the retry after the Riccati-transformed one failed
         self.active_pen = None
         self.t_eval = self.t_qp = self.t_qp_solver = self.t_conv = 0.0
         self.deadline = time.perf_counter() + options.time_limit if options.time_limit > 0 else np.inf
@@ -253,6 +254,7 @@ class Iteration:
         self.q = self.data.c @ self.ev.G
         qp = self.qp_now = self.qp if self.use_cone or not self.cones else self.qp_local
         self.reduced = self.solved = None
+        self.mirrored = False
         if self.exact and not self.elastic and hasattr(qp, "solve_if_convex"):
             sol = self._solve_reduced(qp)
             if sol is not None:
@@ -282,6 +284,7 @@ class Iteration:
             # "infeasible" too: at paper-lo's LO stage-2 solution (ν ~ 1e5) their eigenvalues span 1e-8 to 7e10,
             # and PIQP through cvxpy called such a QP infeasible that native PIQP solves in 14 iterations.
             qp_data, Ps, _ = self._assemble(-self.ev.g, mirror=True)
+            self.mirrored = True
             sol = qp.solve(qp_data)
             self._count(sol)
         if not sol.success:
@@ -343,7 +346,18 @@ class Iteration:
         bound's rounding (Filter.search), each alone, ends line-lo's step 88 converged; both are kept, as IPOPT's
         correction covers every constraint. Where ∇J_j ≈ 0 the corrected bound may have no feasible step: that
         QP fails, and the step is searched without a correction.
+
+        None after the mirrored retry (the Riccati-transformed QP failed): the correction re-solves the step's
+        model, and mirrored blocks are a model of |∇²L|, not of the problem's curvature. Measured on
+        authors-lo-section5 at N = 20 with sqp-piqp (the loop here whose steps come from that retry most often:
+        46 corrections of mirrored steps in 60 steps), 60 and 100 closed-loop steps, failed (SQP iterations):
+        with the mirrored QP corrected 4 (2103) and 10 (3755), without a correction 2 (2059) and 5 (3705).
+        Before, the correction re-assembled the Riccati-transformed QP, whose multipliers were then taken
+        without its P_k: 3 (2361) and 6 (4079). authors-lo-section5 at N = 10 and paper-lo-terminal at N = 20:
+        the same failures, iterations within 2 %; the hashed loops of the paper's scenarios bit-identical.
         """
+        if self.mirrored:
+            return None
         if self.reduced is not None:
             qp_data = self._qp_data(*self.reduced, -self.ev.g - g_trial)
         else:
