@@ -184,7 +184,7 @@ def run_closed_loop(
             J1=float(J[0]), J2=float(J[1]), J1_star=d.J1_star, delta=d.delta,
             solve_time_s=d.solve_time_s, iterations=d.iterations, status=d.status, success=d.success,
         )
-        row.update({f"stat_{key}": float(v) for key, v in d.result.stats.items()})
+        row.update({f"stat_{key}": v for key, v in d.stats.items()})
         row.update({f"ctrl_{key}": float(v) for key, v in d.controller.items()})
         rows.append(row)
         xi_next = plant.step(xi, d.omega)

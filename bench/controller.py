@@ -45,10 +45,20 @@ class Decision:
     def iterations(self) -> int:
         return sum(s["iterations"] for s in self.stages)
 
+    @property
+    def stats(self) -> dict[str, float]:
+        """The backend's stats of ``result``, its times (keys ending in ``_s``) summed over the stages as
+        ``solve_time_s`` is: a step's QP-solver time then compares with its solve time, LO's two stages too."""
+        out = {key: float(v) for key, v in self.result.stats.items()}
+        for key in out:
+            if key.endswith("_s"):
+                out[key] = sum(float(s["stats"].get(key, 0.0)) for s in self.stages)
+        return out
+
 
 def _stage_record(stage: str, r: SolveResult) -> dict:
     return {"stage": stage, "status": r.status, "success": r.success,
-            "iterations": r.iterations, "solve_time_s": r.solve_time_s}
+            "iterations": r.iterations, "solve_time_s": r.solve_time_s, "stats": dict(r.stats)}
 
 
 class MOMPCController:

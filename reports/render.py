@@ -18,7 +18,8 @@ import pandas as pd
 COLUMN_TITLES = {
     "scenario": "scenario", "solver": "solver", "start": "start", "steps": "steps", "solves": "solves",
     "success_rate": "success", "failed_steps": "failed", "sgm_ms": "sgm [ms]", "median_ms": "median [ms]",
-    "p95_ms": "p95 [ms]", "max_ms": "max [ms]", "median_iterations": "iterations (median)",
+    "p95_ms": "p95 [ms]", "max_ms": "max [ms]", "qp_solver_ms": "QP solver [ms]", "qp_solver_share": "QP solver share",
+    "median_iterations": "iterations (median)",
     "rt_violations": "> dt", "rms_path_error_m": "RMS path error, t ≥ T/2 [m]",
     "final_path_error_m": "final path error [m]", "mean_surge_last_5s": "surge, last 5 s [m/s]",
     "convergence_time_s": "converged at [s]", "max_constraint_violation": "max bound violation",
@@ -42,7 +43,7 @@ def format_cell(column: str, value: Any) -> str:
     """The text of one table cell (shared by the HTML and Markdown renderings)."""
     if _missing(value):
         return "—"
-    if column in ("success_rate", "agree_rate"):
+    if column in ("success_rate", "agree_rate", "qp_solver_share"):
         return f"{100 * float(value):.1f} %"
     if column in ("median_step_s", "p95_step_s"):
         return f"{1e3 * float(value):.3g}"

@@ -13,6 +13,8 @@ DT = 0.1
 TIMES = {"ipopt": [0.002, 0.002, 0.004, 0.002, 0.2], "fastqp": [0.001, 0.001, 0.003, 0.001, 0.001]}
 SUCCESS = {"ipopt": [True] * 5, "fastqp": [True, True, False, True, True]}
 ITERATIONS = {"ipopt": [10, 8, 6, 6, 5], "fastqp": [3, 3, 50, 2, 2]}
+# fastqp's QP-solver share of each step's time (its stat qp_solver_s); ipopt reports none.
+QP_SHARE = {"ipopt": None, "fastqp": [0.5, 0.4, 0.2, 0.6, 0.5]}
 # The new fields of run.json (docs/formats.md): the backend's own record and the vehicle.
 AGREEMENT_TOL = {"ipopt": 1e-6, "fastqp": 1e-4}
 APPROXIMATE = {"ipopt": None, "fastqp": "first-order QP iterations (test)"}
@@ -69,6 +71,8 @@ def write_run_dir(d: Path, scenario: str, solver: str, old_format: bool = False,
             "iterations": None if last else ITERATIONS[solver][k], "sdot": None,
             **({} if old_format else {"stat_qp_time_s": None if last else 0.5 * TIMES[solver][k],
                                       "ctrl_J_alpha": None if last or k == 2 else 1.5}),
+            **({} if old_format or QP_SHARE[solver] is None else
+               {"stat_qp_solver_s": None if last else QP_SHARE[solver][k] * TIMES[solver][k]}),
         })
     pd.DataFrame(rows).to_csv(d / "trajectory.csv", index=False)
     pd.DataFrame({"s": [0.0, 1.0], "x": [0.0, 1.0], "y": [0.0, 0.0]}).to_csv(d / "path.csv", index=False)

@@ -113,3 +113,20 @@ def test_reproduce_writes_claims_figures_and_report(tmp_path):
     for run in ("ws-paper-beta0.1", "ws-authors-beta10", "lo-paper", "lo-authors-eps100"):
         summary = json.loads((out / "runs" / run / "summary.json").read_text())
         assert summary["steps"] == 20
+
+
+def test_a_steps_times_in_its_stats_are_summed_over_its_stages():
+    """LO solves two stages per step: the logged times (stat keys ending in _s) add both, as solve_time_s does,
+    so that a step's QP-solver time compares with its solve time; the other stats are the last stage's."""
+    from bench.controller import MOMPCController
+    from problems.scenario import load_builtin
+
+    pb = build_problem(load_builtin("paper-lo"))
+    xi = pb.initial_xi()
+    d = MOMPCController(pb, make_solver("sqp-piqp")).decide(xi, 0.0, xi[6])
+    assert [s["stage"] for s in d.stages] == ["lo1", "lo2"] and d.success
+    first, last = (s["stats"] for s in d.stages)
+    for key in ("qp_solver_s", "qp_s", "eval_s"):
+        assert d.stats[key] == pytest.approx(first[key] + last[key], rel=1e-12) and first[key] > 0 and last[key] > 0
+    assert d.stats["kkt"] == last["kkt"]
+    assert 0 < d.stats["qp_solver_s"] < d.solve_time_s

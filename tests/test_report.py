@@ -9,7 +9,7 @@ from bench.cli import main
 from reports.comparison import (
     benchmark_table, closed_loop_table, format_cell, headline_table, load_results, shifted_geometric_mean, solve_table, write_report,
 )
-from tests.report_fixtures import TIMES, seal, write_results
+from tests.report_fixtures import QP_SHARE, TIMES, seal, write_results
 
 
 def test_shifted_geometric_mean_by_hand():
@@ -40,6 +40,10 @@ def test_closed_loop_table_every_cell(results):
         assert row["p95_ms"] == pytest.approx(1e3 * np.percentile(times, 95))
         assert row["max_ms"] == pytest.approx(1e3 * times.max())
     assert ip["median_iterations"] == 6 and fq["median_iterations"] == 3
+    # the QP solver's time where the trajectory has it, per step: median 0.5 ms of 1 ms steps; shares 0.2 … 0.6
+    assert fq["qp_solver_ms"] == pytest.approx(1e3 * np.median(np.array(QP_SHARE["fastqp"]) * TIMES["fastqp"]))
+    assert fq["qp_solver_share"] == pytest.approx(np.median(QP_SHARE["fastqp"]))
+    assert math.isnan(ip["qp_solver_ms"]) and math.isnan(ip["qp_solver_share"])
     assert ip["rms_path_error_m"] == 0.02 and fq["rms_path_error_m"] == 0.03
     assert ip["speedup_vs_reference"] == 1.0 and fq["speedup_vs_reference"] == pytest.approx(2.0)  # medians 2 ms and 1 ms
     assert ip["scenario"] == fq["scenario"] == "synt-ws"

@@ -116,7 +116,9 @@ def _intro(doc: Doc, res: Results, title: str) -> None:
              "solves the same discrete-time problem. Definitions: success = successful steps (or solves) over "
              f"all; sgm = shifted geometric mean of the per-step solve time with shift {SHIFT_S * 1e3:g} ms, over every "
              "step, failed steps at their measured time; > dt = steps whose solve took longer than the sampling "
-             f"period; speed-up = the median of {ref} over the backend's; objective gap = (f − f_ref)/max(1, |f_ref|) "
+             "period; QP solver = the time inside the QP solver's own calls (where a backend reports it), median "
+             "per step, and its share of the step's solve time (median per step); "
+             f"speed-up = the median of {ref} over the backend's; objective gap = (f − f_ref)/max(1, |f_ref|) "
              f"against {ref}, solved at a tight tolerance on the same problem; KKT residual computed from the problem "
              "(projected gradient, bound and objective-bound multipliers), not taken from the solver.", note=True)
 
@@ -127,6 +129,8 @@ def _closed_loops(doc: Doc, runs: list[Run], closed: pd.DataFrame, scenario: str
         rows = rows.drop(columns="reference")
     if rows["run_status"].fillna("completed").eq("completed").all():
         rows = rows.drop(columns="run_status")  # shown only where a guard ended a run
+    if rows["qp_solver_ms"].isna().all():
+        rows = rows.drop(columns=["qp_solver_ms", "qp_solver_share"])  # no backend here reports its QP solver's time
     doc.heading(f"Scenario {scenario}: closed loop")
     doc.para(notes.missing_reference(runs), note=True)
     doc.table(rows, _speedup_title(reference_labels(rows)))

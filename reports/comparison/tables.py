@@ -5,6 +5,9 @@ Statistics:
 * shifted geometric mean of the per-step solve time, shift 1 ms, over every step
   (failed steps at their measured time): exp(mean(log(t + s))) − s;
 * real-time violations: steps whose solve time exceeds the sampling period dt;
+* QP solver: where a run's trajectory has the stat ``qp_solver_s`` (the time inside the QP solver's own
+  calls, docs/formats.md), its median per step and the median per step of its share of the solve time;
+  the rest of a step is the backend's own work around the QP solver;
 * speed-up: the reference backend's median over the backend's, same scenario (closed loops)
   or same benchmark group and file; the reference is the run whose run.json
   ``backend_record`` says ``"reference": true`` (the benchmark whose ``extra_info`` does),
@@ -50,6 +53,9 @@ def _run_row(run: Run) -> dict[str, Any]:
     times = _floats(traj["solve_time_s"])
     ok = true_mask(traj["success"])
     dt = float(run.meta.get("dt") or math.nan)
+    inner = _floats(traj["stat_qp_solver_s"]) if "stat_qp_solver_s" in traj else np.full(len(traj), math.nan)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        share = inner / times
     s = run.summary
     return {
         "scenario": run.scenario, "solver": run.config_label, "reference": run.is_reference,
@@ -58,6 +64,7 @@ def _run_row(run: Run) -> dict[str, Any]:
         "sgm_ms": 1e3 * shifted_geometric_mean(times),
         "median_ms": 1e3 * _stat(np.nanmedian, times), "p95_ms": 1e3 * _stat(np.nanpercentile, times, 95),
         "max_ms": 1e3 * _stat(np.nanmax, times),
+        "qp_solver_ms": 1e3 * _stat(np.nanmedian, inner), "qp_solver_share": _stat(np.nanmedian, share),
         "median_iterations": _stat(np.nanmedian, _floats(traj["iterations"])) if "iterations" in traj else math.nan,
         "rt_violations": int(np.sum(times > dt)) if np.isfinite(dt) else 0,
         "rms_path_error_m": s.get("rms_path_error_second_half"), "final_path_error_m": s.get("final_path_error"),
