@@ -233,3 +233,11 @@ def test_cached_model_and_qps_let_the_problem_go():
     del pb
     gc.collect()
     assert ref() is None
+
+
+@pytest.mark.parametrize("name", ["sqp-cvxpy-clarabel", "sqp-cvxpy-piqp"])
+def test_the_cvxpy_routes_report_their_qp_solvers_time(name):
+    """The solve times the QP solver reports to cvxpy: PIQP reports 0 unless asked to time itself."""
+    log = run_closed_loop(problem_for("paper-ws"), make_solver(name), steps=3)
+    for r in log.rows[:-1]:
+        assert 0 < r["stat_qp_solver_s"] < r["stat_qp_s"] <= r["solve_time_s"]

@@ -153,7 +153,8 @@ def _cvxpy_settings(solver: str, tol: float, max_iter: int, cone: bool) -> dict:
         return {"tol_gap_abs": tol, "tol_gap_rel": tol, "tol_feas": tol, "tol_ktratio": max(tol, 1e-10),
                 "max_iter": max_iter, "presolve_enable": False, **({} if cone else CLARABEL_ACCURACY)}
     if solver == "PIQP":
-        return {"eps_abs": tol, "eps_rel": tol, "max_iter": max_iter}
+        # compute_timings: without it PIQP's run_time, the solve time cvxpy reports, is 0
+        return {"eps_abs": tol, "eps_rel": tol, "max_iter": max_iter, "compute_timings": True}
     if solver == "OSQP":
         # A first-order method: on these ill-conditioned subproblems the interior-point tolerances
         # take 1e4–1e5 ADMM iterations, or more than max_iter (a failed QP); polishing on the
