@@ -104,13 +104,14 @@ class Compiled:
             self._buffer.set_res(i, memoryview(r))
 
     def _load(self, args: Sequence[np.ndarray | float]) -> None:
+        # slot[...] = …: ndarray's own assignment, a third of np.copyto's cost (its dispatch) on these sizes
         for slot, value in zip(self._args, args):
             if type(value) is np.ndarray and value.ndim == 1:
-                np.copyto(slot, value)  # the common case, a third of the general path's cost
+                slot[...] = value  # the common case
             elif type(value) is float:
-                slot[:] = value
+                slot[...] = value
             else:
-                slot[:] = np.ravel(value, order="F")
+                slot[...] = np.ravel(value, order="F")
 
     def __call__(self, *args: np.ndarray | float) -> list[np.ndarray]:
         self._load(args)
