@@ -104,14 +104,11 @@ class Compiled:
             self._buffer.set_res(i, memoryview(r))
 
     def _load(self, args: Sequence[np.ndarray | float]) -> None:
-        # slot[...] = …: ndarray's own assignment, a third of np.copyto's cost (its dispatch) on these sizes
+        # ndarray's own assignment: a third of np.copyto's cost (its dispatch) on these sizes. Flat arrays and
+        # floats (the common case) go in as they are, anything else column-major.
         for slot, value in zip(self._args, args):
-            if type(value) is np.ndarray and value.ndim == 1:
-                slot[...] = value  # the common case
-            elif type(value) is float:
-                slot[...] = value
-            else:
-                slot[...] = np.ravel(value, order="F")
+            flat = type(value) is float or (type(value) is np.ndarray and value.ndim == 1)
+            slot[...] = value if flat else np.ravel(value, order="F")
 
     def __call__(self, *args: np.ndarray | float) -> list[np.ndarray]:
         self._load(args)
