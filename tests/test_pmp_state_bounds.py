@@ -170,13 +170,47 @@ def test_lo_stage_2_with_the_terminal_set_does_not_fall_back_to_the_stage_1_plan
     """paper-lo-terminal's stage 2 (J1 ≤ J1* + ε beside ξ̃_N = 0): the active bound is a row of the KKT step with the
     terminal set (Functions.kkt_step), ν moves with μ. With μ fixed per inner solve and ν by ν ← ν + ρ(J1 − δ) alone,
     stage 2 failed on 42 of 100 steps (here steps 1 and 26 …: ε ~ 1e-5 takes ν ~ 1e6 … 1e7, which ρ up to 1e13 did not
-    reach, and ρ_x grew to 1e14), and the stage-1 plan was applied instead; measured none of 100 with the KKT rows."""
+    reach, and ρ_x grew to 1e14), and the stage-1 plan was applied instead; measured none of 100 with the KKT rows.
+    The regime starts at step 24 where stage 1 fails on steps 3 … 7 (each failure restarts Theorem 3's ε from the
+    fixed rule), at step 31 where none does (ν 9e4, then 8e5 at step 32)."""
     pb = problem_for("paper-lo-terminal")
-    log = run_closed_loop(pb, make_solver("pmp-newton"), steps=30)
+    log = run_closed_loop(pb, make_solver("pmp-newton"), steps=36)
     fallbacks = [(k, r["status"]) for k, r in enumerate(log.rows[:-1]) if str(r["status"]).startswith("stage 2:")]
     assert not fallbacks, fallbacks
     nu = [r["nu"] for r in log.rows[:-1] if r["success"] and r.get("nu") is not None]
     assert max(nu) > 1e5  # the degenerate regime was reached (IPOPT's ν there: 1e5 … 1e7)
+
+
+def test_far_warm_starts_beside_the_terminal_set_are_solved():
+    """paper-lo-terminal's first steps: the stage-1 warm start (the previous plan shifted, its last input repeated)
+    ends 0.7 … 1.1 off ξ̃_N = 0. There the KKT step asked for forces of 2e3 … 2e4 against bounds of 500, the
+    fraction-to-boundary rule cut it to 1e-3 … 1e-1, and stage 1 failed on steps 3, 4, 5 and 7 at the iteration limit
+    (100). Step 3 is solved along the projected search path (solvers.pmp.newton._backtrack) in 35 iterations; a warm
+    start Newton at γ does not solve is solved again along the barrier homotopy (solvers.pmp.augmented)."""
+    pb = problem_for("paper-lo-terminal")
+    solver = make_solver("pmp-newton")
+    stage1 = []
+    solve = solver.solve
+
+    def recording(ocp, x0, P, scal, guess):
+        r = solve(ocp, x0, P, scal, guess)
+        if not scal.bounds:
+            stage1.append(r)
+        return r
+
+    solver.solve = recording
+    log = run_closed_loop(pb, solver, steps=8)
+    assert all(r["success"] for r in log.rows[:-1]), log.status_counts()
+    assert stage1[3].success and stage1[3].iterations <= 60, (stage1[3].status, stage1[3].iterations)
+
+
+def test_cgmres_restarts_beside_the_terminal_set_take_the_kkt_steps():
+    """paper-lo-terminal by C/GMRES: after a drift, its corrections and restarts are Newton from a warm start with the
+    KKT steps in (U, μ) and the projected search path (solvers/pmp/solver.py). With μ fixed per inner solve, stage 1
+    failed on steps 1, 3, 6 and 9 of the first 12 (6 of 100); with the KKT steps on 1 and 4 (2 of 100)."""
+    log = run_closed_loop(problem_for("paper-lo-terminal"), make_solver("pmp-cgmres"), steps=12)
+    failed = [k for k, r in enumerate(log.rows[:-1]) if not r["success"]]
+    assert len(failed) <= 2, [(k, log.rows[k]["status"]) for k in failed]
 
 
 def test_cgmres_stage_1_updates_are_not_wrong_successes():

@@ -31,9 +31,11 @@ Methods (``PMPSolver(name, options, method=...)``; backends pmp-newton, pmp-cgmr
   The line search follows the curve u_k(α) = ū_k + α k̃_k + K_k (z_k − z̄_k)
   along the nonlinear dynamics, K_k the recursion's feedback gains and k̃ chosen so that it
   leaves U along d, shortened by the fraction-to-boundary rule (U stays strictly inside the
-  bounds), with Armijo backtracking on Φ. From a cold start (a guess without costates) the
+  bounds), with Armijo backtracking on Φ (with state equalities, where that rule shortens the step, first along the
+  projected path, each input kept within the rule's share of its gaps). From a cold start (a guess without costates) the
   barrier weight is decreased geometrically, ``gamma_init``, ``gamma_init``·``gamma_factor``, …
-  down to γ; a warm start solves at γ directly. Converged: |H_ω| ≤ ``tol``·max(1, ‖∇f‖∞) (scaled
+  down to γ; a warm start solves at γ directly (beside state equalities, one that fails there is solved again from
+  the guess along those levels: solvers.pmp.augmented). Converged: |H_ω| ≤ ``tol``·max(1, ‖∇f‖∞) (scaled
   with the level) plus the barrier term's rounding error, or a Newton step below 1e-12 relative,
   or a predicted decrease of Φ below 1e3·eps·|Φ|. (At an active bound the curvature γ/gap² is
   ~1e10 and the Jacobian's condition ~1e13, so ‖H_ω‖∞ stalls at 1e-3 … 1 while U is

@@ -18,7 +18,7 @@ import numpy as np
 
 from problems.ocp import OCP
 from solvers.compiled import Compiled
-from solvers.pmp.bounds import InputBounds
+from solvers.pmp.bounds import FRACTION_TO_BOUNDARY, InputBounds
 from solvers.pmp.riccati import PIVOT_FLOOR, SHIFT, StageBlocks, hessian_diagonal, riccati_solve
 from solvers.pmp.states import StateBounds, state_terms
 
@@ -46,7 +46,7 @@ class Theta:
         self.mu = np.zeros((len(x0), P.shape[1] - 1))
         self.rho_x = 1.0
         self.relax = 0.0
-        self.kkt = True  # the KKT step on the state equalities (Functions.kkt_active): pmp-newton's warm starts
+        self.kkt = True  # the KKT step on the state equalities (Functions.kkt_active): warm starts
         self.deadline = np.inf  # perf_counter time past which Newton stops with "timeout" (option time_limit)
 
     def args(self, gamma: float) -> list:
@@ -177,19 +177,21 @@ def _blocks(ocp: OCP, n_rhs: int) -> tuple[list, list, list, list]:
 
 
 def _rollout(ocp: OCP) -> tuple[list, list]:
-    """(inputs x̂, Ū, Z̄, k̃, K, α; output U(α)): the inputs u_k = ū_k + α k̃_k + K_k (z_k − z̄_k) along h from x̂.
+    """(inputs x̂, Ū, Z̄, k̃, K, α, L, H; output U(α)): the inputs u_k = ū_k + α k̃_k + K_k (z_k − z̄_k) along h from
+    x̂, each kept in [l_k, h_k] (columns of L, H; ±∞: unchanged).
 
     One stage folded over the N stages (mapaccum), K_k in columns k·nx … (k+1)·nx − 1 of K (nu × nx·N).
     """
     N, nx, nu = ocp.N, ocp.nx, ocp.nu
     z, ub, zb, kt, K, a = (ca.SX.sym("z", nx), ca.SX.sym("u", nu), ca.SX.sym("zb", nx), ca.SX.sym("k", nu),
                            ca.SX.sym("K", nu, nx), ca.SX.sym("alpha"))
-    u = ub + a * kt + ca.mtimes(K, z - zb)
-    stage = ca.Function("pmp_rollout_stage", [z, ub, zb, kt, K, a], [ocp.dynamics(z, u), u])
+    lo, hi = ca.SX.sym("lo", nu), ca.SX.sym("hi", nu)
+    u = ca.fmin(ca.fmax(ub + a * kt + ca.mtimes(K, z - zb), lo), hi)
+    stage = ca.Function("pmp_rollout_stage", [z, ub, zb, kt, K, a, lo, hi], [ocp.dynamics(z, u), u])
     x0, U, Zb, Kt = ca.MX.sym("x0", nx), ca.MX.sym("U", nu, N), ca.MX.sym("Z", nx, N + 1), ca.MX.sym("k", nu, N)
-    Ks, alpha = ca.MX.sym("K", nu, nx * N), ca.MX.sym("alpha")
-    _, Ua = stage.mapaccum("pmp_rollout_fold", N)(x0, U, Zb[:, :N], Kt, Ks, alpha)
-    return [x0, U, Zb, Kt, Ks, alpha], [Ua]
+    Ks, alpha, Lo, Hi = ca.MX.sym("K", nu, nx * N), ca.MX.sym("alpha"), ca.MX.sym("lo", nu, N), ca.MX.sym("hi", nu, N)
+    _, Ua = stage.mapaccum("pmp_rollout_fold", N)(x0, U, Zb[:, :N], Kt, Ks, alpha, Lo, Hi)
+    return [x0, U, Zb, Kt, Ks, alpha, Lo, Hi], [Ua]
 
 
 class Functions(InputBounds):
@@ -230,6 +232,7 @@ class Functions(InputBounds):
         self._shifted_expressions = None if n_eq else (ins_b, shifted, jit)
         self._shifted: Compiled | None = None
         self._rollout = Compiled("pmp_rollout", *_rollout(ocp), jit=jit)
+        self._unclipped = (np.full((nu, N), -np.inf), np.full((nu, N), np.inf))
         self._dense = None  # the dense Jacobian of H_ω, built on first use (newton)
         self._sizes = (N, nx, nu)
 
@@ -398,14 +401,22 @@ class Functions(InputBounds):
         except np.linalg.LinAlgError:  # dependent rows (A rank deficient): the least-squares step
             return np.linalg.lstsq(A @ X, c + A @ y, rcond=None)[0]
 
-    def trial(self, U: np.ndarray, th: Theta, feedback: tuple, alpha: float) -> np.ndarray:
+    def trial(self, U: np.ndarray, th: Theta, feedback: tuple, alpha: float,
+              projected: bool = False) -> np.ndarray:
         """U(α) = (ū_k + α k̃_k + K_k (z_k(α) − z̄_k))_k along h from x̂, ``feedback`` = (K, k̃, Z̄) of newton_step.
 
         k̃_k = d_k − K_k δz_k with δz the linearised states' response to d: the curve leaves U along d,
         U(α) = U + α d + O(α²), and K_k feeds the nonlinear states' deviation back (solvers.pmp.newton).
+        ``projected``: each input kept within the fraction-to-boundary rule's share of its gaps at U (the
+        projected search path of solvers.pmp.newton._backtrack), strictly inside the bounds for every α.
         """
         K, kt, Z = feedback
-        return self._rollout(th.x0, U, Z, kt, K.transpose(1, 0, 2).reshape(K.shape[1], -1), alpha)[0]
+        if projected:
+            lo, hi = self.gaps(U)
+            low, high = U - FRACTION_TO_BOUNDARY * lo, U + FRACTION_TO_BOUNDARY * hi
+        else:
+            low, high = self._unclipped
+        return self._rollout(th.x0, U, Z, kt, K.transpose(1, 0, 2).reshape(K.shape[1], -1), alpha, low, high)[0]
 
     def model_curvature(self, U: np.ndarray, th: Theta, gamma: float) -> np.ndarray:
         """diag ∇²Φ less the input barrier's curvature, (nu, N): the model part of the Jacobian's diagonal."""

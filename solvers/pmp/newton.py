@@ -20,9 +20,11 @@ is inactive drops it (the relaxed and exact Φ coincide there), and a solve only
 a relaxed solution δ is dropped if it is strictly inside, else divided by 10, and below MIN_RELAX the
 solve fails ("states outside their bounds").
 
-State equalities with theta.kkt (pmp-newton's warm starts, barrier exact: Functions.kkt_active): the step is the
+State equalities with theta.kkt (warm starts, barrier exact: Functions.kkt_active): the step is the
 KKT step in (U, μ) (Functions.kkt_step); μ takes the primal step's share of Δμ, converged needs ‖g‖∞ ≤ ``al_tol``
-too, and a step whose change of Φ is below Φ's precision is still taken in full where it reduces ‖g‖∞.
+too, and a step whose change of Φ is below Φ's precision is still taken in full where it reduces ‖g‖∞. Where the
+fraction-to-boundary rule shortens such a step, the line search first tries the projected path, each input kept
+within the rule's share of its gaps (_backtrack).
 """
 
 from __future__ import annotations
@@ -119,7 +121,7 @@ def newton(fun: Functions, U: np.ndarray, theta: Theta, o: "PMPOptions", gamma: 
                 return _solved(U, theta, it)
             F, Phi, Z, Lam, J = fun.residual(U, theta, gamma)
             continue
-        step, trial, evaluated = _backtrack(fun, U, d, feedback, theta, gamma, Phi, slope)
+        step, trial, evaluated = _backtrack(fun, U, d, feedback, theta, gamma, Phi, slope, F if kkt else None)
         if step < MIN_STEP or Phi - evaluated[1] <= 10 * EPS * magnitude:
             # Φ cannot decrease any further in floating point: accept if stationary enough.
             ok = bool(np.all(np.abs(F) <= 1e3 * (tol + fun.rounding(U, gamma)))) and theta.relax == 0
@@ -167,12 +169,28 @@ def _tighten(fun: Functions, Z: np.ndarray, theta: Theta) -> bool:
 
 
 def _backtrack(fun: Functions, U: np.ndarray, d: np.ndarray, feedback: tuple, theta: Theta, gamma: float,
-               Phi: float, slope: float) -> tuple[float, np.ndarray, tuple]:
+               Phi: float, slope: float, F: np.ndarray | None = None) -> tuple[float, np.ndarray, tuple]:
     """Armijo backtracking on Φ from the fraction-to-boundary step: (step, trial U, residual there).
 
+    With ``F`` (H_ω at U: the KKT steps beside state equalities), where the fraction-to-boundary rule shortens the
+    step, first along the projected path U(α) with each input kept within that rule's share of its gaps
+    (Functions.trial, projected), α = 1, 1/2, … above the rule's step, with Armijo's condition on the first-order
+    change H_ωᵀ(U(α) − U): a few inputs that would cross their bounds stop short of them, the others take their
+    step (a projected Newton search, Bertsekas 1982). Without it, at paper-lo-terminal's step-3 warm start (z_N 0.82
+    off the set) the KKT steps asked for |d| of 2e3 … 2e4 against forces bounded by 500 (free inputs of a nearly flat
+    cost), the rule cut every component to 1e-3 … 1e-1 of its step and ‖g‖∞ fell from 0.82 to 8e-3 in the 100
+    iterations (converged after 165); along the projected path to 0.10 in the first step (converged after 35).
     Below MIN_STEP it stops with the step below it and the last trial evaluated (at twice that step).
     """
     step = fun.max_step(U, d)
+    alpha = 1.0
+    while F is not None and alpha > step:
+        trial = fun.trial(U, theta, feedback, alpha, projected=True)
+        evaluated = fun.merit(trial, theta, gamma)
+        change = float(np.sum(F * (trial - U)))
+        if np.isfinite(evaluated[1]) and change < 0 and evaluated[1] <= Phi + ARMIJO * change:
+            return alpha, trial, evaluated
+        alpha *= 0.5
     while True:
         trial = fun.trial(U, theta, feedback, step)
         evaluated = fun.merit(trial, theta, gamma)

@@ -124,11 +124,14 @@ class PMPSolver:
             return SolveResult.failure(self.name, ocp, guess, invalid)
         fun = self._functions(ocp, bounded)
         theta = Theta(data[0], data[1].T, data[2], data[3])
-        # The KKT step on the state equalities in Newton (solvers.pmp.functions.kkt_step): pmp-newton's warm starts
-        # only. In pmp-cgmres's restarts and corrections it failed 91 of paper-lo-terminal's 100 steps (15 without);
-        # from authors-lo-section5's cold start (the barrier homotopy, relaxed) it converged to another local
-        # solution of stage 1 (objective 64728 against IPOPT's 64660, which μ fixed per inner solve finds).
-        theta.kkt = self.method == "newton" and guess.lam_dyn is not None
+        # The KKT step on the state equalities in Newton (solvers.pmp.functions.kkt_step), from warm starts only: from
+        # authors-lo-section5's cold start (the barrier homotopy, relaxed) it converged to another local solution of
+        # stage 1 (objective 64728 against IPOPT's 64660, which μ fixed per inner solve finds). In pmp-cgmres's
+        # restarts and corrections too since Newton's projected search path and restart (solvers.pmp.newton,
+        # solvers.pmp.augmented): 100 closed-loop steps, failed (iterations), μ fixed per inner solve → KKT steps:
+        # paper-lo-terminal 6 (8931) → 2 (4416), authors-lo-section5 5 (4778) → 3 (3317); before those two, the KKT
+        # steps had failed 91 of paper-lo-terminal's 100 steps there.
+        theta.kkt = guess.lam_dyn is not None
         if self.options.time_limit > 0:
             theta.deadline = start + self.options.time_limit
         kept = memory.pop(bounded, None)
