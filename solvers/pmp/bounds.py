@@ -28,6 +28,11 @@ class InputBounds:
     def gaps(self, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return U - self._lb, self._ub - U
 
+    def projection_box(self, U: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high): U less / plus FRACTION_TO_BOUNDARY of its gaps, the box of a projected search path from U."""
+        lo, hi = self.gaps(U)
+        return U - FRACTION_TO_BOUNDARY * lo, U + FRACTION_TO_BOUNDARY * hi
+
     def strictly_inside(self, U: np.ndarray) -> bool:
         return bool((U > self._lb).all() and (U < self._ub).all())
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from problems.ocp import OCP
 from solvers.compiled import Compiled
-from solvers.pmp.bounds import FRACTION_TO_BOUNDARY, InputBounds
+from solvers.pmp.bounds import InputBounds
 from solvers.pmp.riccati import PIVOT_FLOOR, SHIFT, StageBlocks, hessian_diagonal, riccati_solve
 from solvers.pmp.states import StateBounds, state_terms
 
@@ -402,20 +402,16 @@ class Functions(InputBounds):
             return np.linalg.lstsq(A @ X, c + A @ y, rcond=None)[0]
 
     def trial(self, U: np.ndarray, th: Theta, feedback: tuple, alpha: float,
-              projected: bool = False) -> np.ndarray:
+              box: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
         """U(α) = (ū_k + α k̃_k + K_k (z_k(α) − z̄_k))_k along h from x̂, ``feedback`` = (K, k̃, Z̄) of newton_step.
 
         k̃_k = d_k − K_k δz_k with δz the linearised states' response to d: the curve leaves U along d,
         U(α) = U + α d + O(α²), and K_k feeds the nonlinear states' deviation back (solvers.pmp.newton).
-        ``projected``: each input kept within the fraction-to-boundary rule's share of its gaps at U (the
-        projected search path of solvers.pmp.newton._backtrack), strictly inside the bounds for every α.
+        ``box``: each input kept in it (projection_box(U): within the fraction-to-boundary rule's share of its gaps,
+        the projected search path of solvers.pmp.newton._backtrack, strictly inside the bounds for every α).
         """
         K, kt, Z = feedback
-        if projected:
-            lo, hi = self.gaps(U)
-            low, high = U - FRACTION_TO_BOUNDARY * lo, U + FRACTION_TO_BOUNDARY * hi
-        else:
-            low, high = self._unclipped
+        low, high = self._unclipped if box is None else box
         return self._rollout(th.x0, U, Z, kt, K.transpose(1, 0, 2).reshape(K.shape[1], -1), alpha, low, high)[0]
 
     def model_curvature(self, U: np.ndarray, th: Theta, gamma: float) -> np.ndarray:

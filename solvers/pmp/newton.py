@@ -174,7 +174,7 @@ def _backtrack(fun: Functions, U: np.ndarray, d: np.ndarray, feedback: tuple, th
 
     With ``F`` (H_ω at U: the KKT steps beside state equalities), where the fraction-to-boundary rule shortens the
     step, first along the projected path U(α) with each input kept within that rule's share of its gaps
-    (Functions.trial, projected), α = 1, 1/2, … above the rule's step, with Armijo's condition on the first-order
+    (InputBounds.projection_box), α = 1, 1/2, … above the rule's step, with Armijo's condition on the first-order
     change H_ωᵀ(U(α) − U): a few inputs that would cross their bounds stop short of them, the others take their
     step (a projected Newton search, Bertsekas 1982). Without it, at paper-lo-terminal's step-3 warm start (z_N 0.82
     off the set) the KKT steps asked for |d| of 2e3 … 2e4 against forces bounded by 500 (free inputs of a nearly flat
@@ -184,8 +184,9 @@ def _backtrack(fun: Functions, U: np.ndarray, d: np.ndarray, feedback: tuple, th
     """
     step = fun.max_step(U, d)
     alpha = 1.0
-    while F is not None and alpha > step:
-        trial = fun.trial(U, theta, feedback, alpha, projected=True)
+    box = fun.projection_box(U) if F is not None and step < 1.0 else None
+    while box is not None and alpha > step:
+        trial = fun.trial(U, theta, feedback, alpha, box)
         evaluated = fun.merit(trial, theta, gamma)
         change = float(np.sum(F * (trial - U)))
         if np.isfinite(evaluated[1]) and change < 0 and evaluated[1] <= Phi + ARMIJO * change:
